@@ -1,0 +1,31 @@
+# zmerge: `make demo` and `make test` create .venv when missing and install into it.
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+DEMO_ENVS  ?= 256
+DEMO_STEPS ?= 3000
+
+.PHONY: install test demo bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: install
+	$(PY) -m pytest -q -n 2 tests
+
+demo: install
+	$(VENV)/bin/zmerge simulate --config configs/default.yaml --envs $(DEMO_ENVS) --steps $(DEMO_STEPS) --plot results/demo
+
+bench: install
+	$(PY) benchmarks/sim_throughput.py
+
+clean:
+	rm -rf $(VENV) results .pytest_cache

@@ -1,0 +1,80 @@
+# zmerge default scenario: the Z-Merge paper's 320 m merge segment (DESIGN.md values).
+# Override any key from the command line: --set traffic.penetration_rate=0.4
+seed: 0
+road:                       # metres along the mainline axis x; m/s
+  length: 320.0             # exit
+  warmup_end: 50.0          # warm-up 0-50, pre-merging zone 50-200
+  merge_start: 200.0        # merging point (MP); merging zone 200-300
+  accel_lane_end: 300.0     # dead end of lane 0 (acceleration lane)
+  ramp_length: 100.0        # on-ramp 100-200 (lane 0)
+  mainline_lanes: 2         # lanes 1 (right) and 2 (left)
+  speed_limit: 32.0
+traffic:
+  mainline_flow: 3600.0     # veh/h per mainline lane, Poisson
+  ramp_flow: 900.0          # veh/h on the ramp, Poisson
+  penetration_rate: 0.6     # share of AVs among arrivals
+  max_vehicles: 128         # vehicle slots per environment
+driver:                     # SUMO defaults for IDM; LC2013-like lane changing
+  accel: 2.6
+  decel: 4.5
+  emergency_decel: 9.0
+  tau: 1.0
+  min_gap: 2.5
+  delta: 4.0
+  length: 5.0
+  max_speed: 55.56
+  speed_factor: 1.0
+  lc_assertive: 1.0
+  lc_speed_gain: 1.0
+  lc_keep_right: 1.0
+  lc_cooperative: 1.0
+  lc_cooperative_margin: 1.0
+  speed_gain_threshold: 0.2
+  speed_gain_lookahead: 1.0
+  keep_right_time: 5.0
+  keep_right_acceptance_time: 7.0
+  overtake_right: false
+  congested_speed: 16.6667
+sim:
+  step_length: 0.1
+  collision_min_gap_factor: 0.0   # physical overlap (SUMO --collision.mingap-factor 0)
+metrics:
+  queue_speed: 2.0          # queue = consecutive vehicles below this speed
+  stop_speed: 0.1           # a ramp vehicle below this on the acceleration lane has stopped
+  comfort_accel: 1.47
+  acceptable_accel: 2.12
+v2x:
+  v2v_range: 100.0
+  v2x_range: 500.0
+  rsu_period_steps: 1
+  latency_steps: 0
+  packet_loss: 0.0
+reward:
+  w_efficiency: 1.0
+  w_safety: 1.0
+  w_comfort: 0.2
+  w_queue: 0.5
+  w_deadlock: 0.5
+  w_lane_change: 0.1
+  ttc_threshold: 1.2
+  lateral_threshold: 12.0
+agent:
+  hidden: [256, 512, 512, 128]
+  accel_min: -4.5
+  accel_max: 2.6
+  gap_min: 5.0
+  gap_max: 20.0
+  multi_pass: false
+train:
+  num_envs: 1
+  episode_steps: 3000
+  total_steps: 1000000
+  batch_size: 64
+  buffer_size: 100000
+  gamma: 0.995
+  lr_actor: 0.0001
+  lr_q: 0.0001
+  epsilon_start: 1.0
+  epsilon_end: 0.01
+  epsilon_decay: 0.999985
+  target_update: 35000

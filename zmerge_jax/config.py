@@ -1,0 +1,372 @@
+"""Typed, frozen configuration for zmerge.
+
+Every number the simulator uses lives here, with its unit and its allowed range. A config is loaded
+from YAML (``configs/*.yaml``), optionally overridden from the command line
+(``--set traffic.penetration_rate=0.4``) and validated; every error names the key and what is allowed.
+
+Defaults are the paper's scenario as fixed in ``DESIGN.md``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the key and what is allowed."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Range declarations: each field carries its allowed range in its metadata.
+# --------------------------------------------------------------------------------------------------
+def _f(default, lo=None, hi=None, *, lo_open=False, hi_open=False, doc=""):
+    return field(default=default, metadata=dict(lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, doc=doc))
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    """Geometry of the merge segment (metres along the mainline axis x, m/s)."""
+
+    length: float = _f(320.0, 0.0, lo_open=True, doc="x of the exit, m")
+    warmup_end: float = _f(50.0, 0.0, doc="end of the warm-up zone = start of the pre-merging zone, m")
+    merge_start: float = _f(200.0, 0.0, lo_open=True, doc="merging point (MP): ramp joins, acceleration lane starts, m")
+    accel_lane_end: float = _f(300.0, 0.0, lo_open=True, doc="dead end of the acceleration lane (lane 0), m")
+    ramp_length: float = _f(100.0, 0.0, lo_open=True, doc="on-ramp length before the MP, m")
+    mainline_lanes: int = _f(2, 1, 6, doc="number of mainline lanes (lanes 1..N); lane 0 is ramp + acceleration lane")
+    speed_limit: float = _f(32.0, 0.0, lo_open=True, doc="speed limit on every lane, m/s")
+
+    @property
+    def ramp_start(self) -> float:
+        return self.merge_start - self.ramp_length
+
+    @property
+    def num_lanes(self) -> int:
+        return self.mainline_lanes + 1
+
+    def check(self, key: str) -> None:
+        if not self.warmup_end < self.merge_start:
+            raise ConfigError(f"{key}.warmup_end ({self.warmup_end}) must be < {key}.merge_start ({self.merge_start})")
+        if not self.merge_start < self.accel_lane_end:
+            raise ConfigError(
+                f"{key}.accel_lane_end ({self.accel_lane_end}) must be > {key}.merge_start ({self.merge_start})")
+        if not self.accel_lane_end < self.length:
+            raise ConfigError(
+                f"zones do not fit the road: {key}.accel_lane_end ({self.accel_lane_end}) must be < "
+                f"{key}.length ({self.length})")
+        if self.ramp_start < 0.0:
+            raise ConfigError(
+                f"zones do not fit the road: {key}.ramp_length ({self.ramp_length}) must be <= "
+                f"{key}.merge_start ({self.merge_start}) so the ramp starts at x >= 0")
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Demand: Poisson arrivals per lane and the AV share."""
+
+    mainline_flow: float = _f(3600.0, 0.0, 20000.0, doc="arrivals per mainline lane, veh/h")
+    ramp_flow: float = _f(900.0, 0.0, 20000.0, doc="arrivals on the ramp, veh/h")
+    penetration_rate: float = _f(0.6, 0.0, 1.0, doc="probability that an arriving vehicle is an AV")
+    max_vehicles: int = _f(128, 8, 4096, doc="vehicle slots per environment (static)")
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """Human driver: SUMO's IDM (MSCFModel_IDM) and an LC2013-like lane-change model."""
+
+    accel: float = _f(2.6, 0.0, 20.0, lo_open=True, doc="IDM maximum acceleration a, m/s^2")
+    decel: float = _f(4.5, 0.0, 20.0, lo_open=True, doc="IDM comfortable deceleration b, m/s^2")
+    emergency_decel: float = _f(9.0, 0.0, 30.0, lo_open=True, doc="emergency-braking floor, m/s^2")
+    tau: float = _f(1.0, 0.0, 10.0, lo_open=True, doc="IDM time headway T, s")
+    min_gap: float = _f(2.5, 0.0, 50.0, doc="IDM jam distance s0 (SUMO minGap), m")
+    delta: float = _f(4.0, 0.0, 20.0, lo_open=True, doc="IDM acceleration exponent")
+    length: float = _f(5.0, 0.5, 30.0, doc="vehicle length, m")
+    max_speed: float = _f(55.56, 0.0, 100.0, lo_open=True, doc="vType maxSpeed, m/s")
+    speed_factor: float = _f(1.0, 0.1, 3.0, doc="desired speed = speed_factor x speed limit (speedDev 0)")
+    lc_assertive: float = _f(1.0, 0.0, 100.0, lo_open=True, doc="LC2013 lcAssertive: secure gaps are divided by it")
+    lc_speed_gain: float = _f(1.0, 0.0, 100.0, doc="LC2013 lcSpeedGain: eagerness to change for speed (0 = never)")
+    lc_keep_right: float = _f(1.0, 0.0, 100.0, doc="LC2013 lcKeepRight: eagerness to return right (0 = never)")
+    lc_cooperative: float = _f(1.0, 0.0, 1.0, doc="mainline followers brake for a blocked merger (0 = never)")
+    lc_cooperative_margin: float = _f(1.0, 0.0, 50.0, doc="extra room a cooperating follower leaves behind the merger, m")
+    speed_gain_threshold: float = _f(0.2, 0.0, 100.0, lo_open=True, doc="accumulated relative gain that triggers a change")
+    speed_gain_lookahead: float = _f(1.0, 0.0, 20.0, lo_open=True, doc="horizon of the anticipated speed per lane, s")
+    keep_right_time: float = _f(5.0, 0.0, 100.0, lo_open=True, doc="seconds of a free right lane before returning right")
+    keep_right_acceptance_time: float = _f(7.0, 0.0, 100.0, lo_open=True, doc="time gap ahead on the right lane counted as free, s")
+    overtake_right: bool = _f(False, doc="allow passing slower left-lane leaders on the right")
+    congested_speed: float = _f(60.0 / 3.6, 0.0, 100.0, doc="below this speed passing on the right is allowed (SUMO), m/s")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Time stepping and collision rules."""
+
+    step_length: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="simulation step dt, s")
+    collision_min_gap_factor: float = _f(0.0, 0.0, 1.0, doc="collision when gap < factor x minGap (0 = physical overlap)")
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Thresholds of the DESIGN.md metrics."""
+
+    queue_speed: float = _f(2.0, 0.0, 50.0, lo_open=True, doc="a vehicle below this speed is queued, m/s")
+    stop_speed: float = _f(0.1, 0.0, 50.0, lo_open=True, doc="a ramp vehicle below this on the acceleration lane has stopped, m/s")
+    comfort_accel: float = _f(1.47, 0.0, 20.0, lo_open=True, doc="comfortable |a| threshold, m/s^2")
+    acceptable_accel: float = _f(2.12, 0.0, 20.0, lo_open=True, doc="acceptable |a| threshold, m/s^2")
+
+
+@dataclass(frozen=True)
+class V2XConfig:
+    """RSU / V2V communication (used by the observation, next issue)."""
+
+    v2v_range: float = _f(100.0, 0.0, 10000.0, lo_open=True, doc="V2V range, m")
+    v2x_range: float = _f(500.0, 0.0, 100000.0, lo_open=True, doc="RSU range, m")
+    rsu_period_steps: int = _f(1, 1, 10000, doc="RSU update period, steps")
+    latency_steps: int = _f(0, 0, 1000, doc="message latency, steps")
+    packet_loss: float = _f(0.0, 0.0, 1.0, doc="probability that an RSU update is lost")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the paper's six reward terms (each squashed by tanh)."""
+
+    w_efficiency: float = _f(1.0, 0.0, 100.0)
+    w_safety: float = _f(1.0, 0.0, 100.0)
+    w_comfort: float = _f(0.2, 0.0, 100.0)
+    w_queue: float = _f(0.5, 0.0, 100.0)
+    w_deadlock: float = _f(0.5, 0.0, 100.0)
+    w_lane_change: float = _f(0.1, 0.0, 100.0)
+    ttc_threshold: float = _f(1.2, 0.0, 100.0, lo_open=True, doc="s")
+    lateral_threshold: float = _f(12.0, 0.0, 1000.0, lo_open=True, doc="m")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """P-DQN networks and the hybrid action's parameter ranges."""
+
+    hidden: tuple = _f((256, 512, 512, 128), doc="hidden layer sizes")
+    accel_min: float = _f(-4.5, -30.0, 0.0)
+    accel_max: float = _f(2.6, 0.0, 30.0)
+    gap_min: float = _f(5.0, 0.0, 100.0)
+    gap_max: float = _f(20.0, 0.0, 100.0)
+    multi_pass: bool = _f(False, doc="MP-DQN Q-network")
+
+    def check(self, key: str) -> None:
+        if not self.gap_min < self.gap_max:
+            raise ConfigError(f"{key}.gap_min ({self.gap_min}) must be < {key}.gap_max ({self.gap_max})")
+        if any((not isinstance(h, int)) or isinstance(h, bool) or h < 1 for h in self.hidden):
+            raise ConfigError(f"{key}.hidden must be a list of positive integers, got {list(self.hidden)}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Double P-DQN training (the paper's table; rescaled in the fast config)."""
+
+    num_envs: int = _f(1, 1, 1_000_000)
+    episode_steps: int = _f(3000, 1, 10_000_000)
+    total_steps: int = _f(1_000_000, 1, 10**12)
+    batch_size: int = _f(64, 1, 1_000_000)
+    buffer_size: int = _f(100_000, 1, 100_000_000)
+    gamma: float = _f(0.995, 0.0, 1.0)
+    lr_actor: float = _f(1e-4, 0.0, 1.0, lo_open=True)
+    lr_q: float = _f(1e-4, 0.0, 1.0, lo_open=True)
+    epsilon_start: float = _f(1.0, 0.0, 1.0)
+    epsilon_end: float = _f(0.01, 0.0, 1.0)
+    epsilon_decay: float = _f(0.999985, 0.0, 1.0)
+    target_update: int = _f(35_000, 1, 10**12)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; ``configs/default.yaml`` is the paper's scenario."""
+
+    seed: int = _f(0, 0, 2**31 - 1)
+    road: RoadConfig = field(default_factory=RoadConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    v2x: V2XConfig = field(default_factory=V2XConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def check(self, key: str) -> None:
+        d = self.driver
+        if d.length + d.min_gap >= self.road.length:
+            raise ConfigError("driver.length + driver.min_gap must be shorter than road.length")
+
+
+# --------------------------------------------------------------------------------------------------
+# Building and validation
+# --------------------------------------------------------------------------------------------------
+def _is_dataclass_type(tp) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _type_name(tp) -> str:
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string", tuple: "a list"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
+
+
+def _coerce(value: Any, tp, key: str):
+    """Check ``value`` against the annotated type ``tp``; ints are accepted where floats are."""
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(float(value)):
+                raise ConfigError(f"{key} must be a finite number, got {value!r}")
+            return float(value)
+    elif tp is tuple:
+        if isinstance(value, (list, tuple)):
+            return tuple(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    raise ConfigError(f"{key} must be {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+
+
+def _check_range(value, meta: Mapping, key: str) -> None:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is None and hi is None or isinstance(value, (bool, tuple)):
+        return
+    lo_ok = lo is None or (value > lo if meta.get("lo_open") else value >= lo)
+    hi_ok = hi is None or (value < hi if meta.get("hi_open") else value <= hi)
+    if not (lo_ok and hi_ok):
+        left = "(" if meta.get("lo_open") else "["
+        right = ")" if meta.get("hi_open") else "]"
+        lo_s = "-inf" if lo is None else f"{lo:g}"
+        hi_s = "inf" if hi is None else f"{hi:g}"
+        raise ConfigError(f"{key} = {value!r} is out of range: allowed {left}{lo_s}, {hi_s}{right}")
+
+
+def from_dict(cls, data: Mapping | None, key: str = ""):
+    """Build dataclass ``cls`` from a (nested) mapping, rejecting unknown keys and wrong types."""
+    data = {} if data is None else data
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{key or 'config'} must be a mapping of settings, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"in '{key}'" if key else "at the top level"
+        raise ConfigError(f"unknown key {', '.join(repr(_join(key, u)) for u in unknown)} {where}; "
+                          f"allowed: {', '.join(sorted(fields))}")
+    kwargs = {}
+    for name, f in fields.items():
+        sub = _join(key, name)
+        tp = hints[name]
+        if name not in data:
+            continue
+        if _is_dataclass_type(tp):
+            kwargs[name] = from_dict(tp, data[name], sub)
+        else:
+            kwargs[name] = _coerce(data[name], tp, sub)
+    obj = cls(**kwargs)
+    validate(obj, key)
+    return obj
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+def validate(obj, key: str = "") -> None:
+    """Range-check every field of ``obj`` (recursively) and run its cross-field ``check``."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        sub = _join(key, f.name)
+        if _is_dataclass_type(hints[f.name]):
+            validate(value, sub)
+        else:
+            _coerce(value, hints[f.name], sub)
+            _check_range(value, f.metadata, sub)
+    if hasattr(obj, "check"):
+        obj.check(key)
+
+
+def to_dict(obj) -> dict:
+    """Plain nested dict (tuples as lists) suitable for YAML/JSON."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``'traffic.penetration_rate=0.4'`` -> (['traffic', 'penetration_rate'], 0.4) (value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    path, raw = text.split("=", 1)
+    path = path.strip()
+    if not path or any(not p for p in path.split(".")):
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"override {text!r}: cannot parse value {raw!r}: {err}") from None
+    return path.split("."), value
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
+    data = _deepcopy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = data
+        for p in path[:-1]:
+            child = node.get(p)
+            if child is None:
+                child = node[p] = {}
+            if not isinstance(child, dict):
+                raise ConfigError(f"override {text!r}: {p!r} is a setting, not a section")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def _deepcopy(d):
+    return {k: _deepcopy(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load ``path`` (YAML), apply ``section.key=value`` overrides, validate and return a frozen Config."""
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as err:
+            raise ConfigError(f"config file {p} is not valid YAML: {err}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a mapping of sections, got {type(data).__name__}")
+    data = apply_overrides(data, overrides)
+    return from_dict(Config, data)
+
+
+def replace(cfg: Config, **sections) -> Config:
+    """``replace(cfg, traffic=dict(penetration_rate=0.0))``: a validated copy with some settings changed."""
+    data = to_dict(cfg)
+    for name, values in sections.items():
+        if isinstance(values, Mapping):
+            data.setdefault(name, {}).update(values)
+        else:
+            data[name] = values
+    return from_dict(Config, data)

@@ -1,0 +1,1 @@
+"""Vehicle dynamics of the fast simulator: IDM, neighbour search, lane changing, insertion."""

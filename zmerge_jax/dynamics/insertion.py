@@ -1,0 +1,78 @@
+"""Poisson arrivals per lane, a per-lane backlog, and safe insertion "as fast as safe".
+
+Each step every lane draws Poisson(flow / 3600 x dt) arrivals into its backlog (as SUMO's
+``period="exp(rate)"`` flows do). At most one waiting vehicle per lane is inserted per step, with its
+back at the lane start, when the gap to the last vehicle of that lane is at least minGap; its speed is
+the largest v <= v0 with ``gap - s0 >= secure_gap(v, v_tail)``, so that IDM needs no more than its
+comfortable braking (SUMO ``departSpeed="max"``). A new vehicle is an AV with probability equal to
+the penetration rate. A slot freed in this step is not reused before the next, so a slot never holds
+two vehicles within one step's events.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from zmerge_jax.dynamics import idm
+from zmerge_jax.road import lane_start
+from zmerge_jax.types import SimParams, VehicleState
+
+SECONDS_PER_HOUR = 3600.0
+
+
+def max_insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):
+    """Largest v in [0, v0] with ``gap - s0 >= v T + v (v - v_tail) / (2 sqrt(a b))`` (v0 with no tail)."""
+    d = params.driver
+    c = 2.0 * jnp.sqrt(d.accel * d.decel)
+    room = jnp.maximum(gap - d.min_gap, 0.0)
+    b = d.tau - v_tail / c
+    v_safe = 0.5 * c * (-b + jnp.sqrt(b * b + 4.0 * room / c))
+    return jnp.where(has_tail, jnp.clip(v_safe, 0.0, v0), v0)
+
+
+def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, backlog, next_id, step,
+                    num_lanes: int, free):
+    """Draw arrivals, insert what fits into ``free`` slots; returns (veh, backlog, inserted, arrivals, next_id)."""
+    d, road, traffic = params.driver, params.road, params.traffic
+    n = veh.x.shape[-1]
+    lanes = jnp.arange(num_lanes, dtype=jnp.int32)
+    flow = jnp.where(lanes == 0, traffic.ramp_flow, traffic.mainline_flow)
+    arrivals = jax.random.poisson(key_arrive, flow / SECONDS_PER_HOUR * params.sim.step_length, (num_lanes,))
+    arrivals = arrivals.astype(jnp.int32)
+    backlog = backlog + arrivals
+
+    front = lane_start(road, lanes) + d.length  # (L,) front bumper of an inserted vehicle
+    in_lane = veh.active[None, :] & (veh.lane[None, :] == lanes[:, None])  # (L, N)
+    back = jnp.where(in_lane, (veh.x - d.length)[None, :], jnp.inf)
+    tail = jnp.argmin(back, axis=1)
+    has_tail = jnp.any(in_lane, axis=1)
+    gap = veh.x[tail] - d.length - front
+    v0 = idm.desired_speed(d, road.speed_limit)
+    speed = max_insertion_speed(params, gap, veh.v[tail], has_tail, v0)
+    fits = ~has_tail | (gap >= d.min_gap)
+    want = (backlog > 0) & fits
+
+    # The k-th inserting lane takes the k-th free slot.
+    rank = jnp.cumsum(want) - 1
+    free_rank = jnp.cumsum(free) - 1
+    match = free[None, :] & (free_rank[None, :] == rank[:, None])  # (L, N)
+    ok = want & jnp.any(match, axis=1)
+    slot = jnp.where(ok, jnp.argmax(match, axis=1), n)  # n = dropped
+
+    is_av = jax.random.bernoulli(key_type, traffic.penetration_rate, (num_lanes,))
+    ids = next_id + jnp.cumsum(ok) - 1
+
+    def put(field, value):
+        return field.at[slot].set(jnp.broadcast_to(value, (num_lanes,)).astype(field.dtype), mode="drop")
+
+    veh = veh.replace(
+        active=put(veh.active, True), vehicle_id=put(veh.vehicle_id, ids), x=put(veh.x, front),
+        v=put(veh.v, speed), accel=put(veh.accel, 0.0), lane=put(veh.lane, lanes), is_av=put(veh.is_av, is_av),
+        from_ramp=put(veh.from_ramp, lanes == 0), min_gap=put(veh.min_gap, d.min_gap),
+        speed_gain_left=put(veh.speed_gain_left, 0.0), speed_gain_right=put(veh.speed_gain_right, 0.0),
+        keep_right=put(veh.keep_right, 0.0), merge_blocked=put(veh.merge_blocked, False),
+        stopped=put(veh.stopped, False), lane_changes=put(veh.lane_changes, 0), depart_step=put(veh.depart_step, step),
+    )
+    inserted = jnp.zeros((n,), bool).at[slot].set(True, mode="drop")
+    backlog = backlog - ok.astype(jnp.int32)
+    return veh, backlog, inserted, arrivals, next_id + jnp.sum(ok).astype(jnp.int32)

@@ -1,0 +1,154 @@
+"""Lane changing close to SUMO's LC2013, vectorised over slots; runs after movement, once per step.
+
+- Strategic: a ramp vehicle on the acceleration lane wants left and merges as soon as the gap is safe.
+- Speed gain: a mainline vehicle accumulates the relative gain of the anticipated speed in the left
+  (right) lane, ``dt * (v_target - v_own) / max(v_target, v_own)``, decaying by 0.5 per second when
+  there is none; it changes when the sum exceeds ``speed_gain_threshold / lc_speed_gain``.
+- Keep right: with a right mainline lane at least as fast, the desire grows by
+  ``dt * min(1, free_time / acceptance_time) / keep_right_time`` and it changes right at
+  ``desire * lc_keep_right >= 1``.
+- Safety (LC2013): blocked if the target-lane leader gap (minus own minGap) is below
+  ``secure_gap(ego, leader) / lc_assertive`` or the follower gap (minus its minGap) is below
+  ``secure_gap(follower, ego) / lc_assertive``. HVs never change onto lane 0.
+- Simultaneous changes into one gap (same target lane and target leader): only the most downstream
+  one goes this step (SUMO changes downstream vehicles first); the others retry next step.
+- Controlled vehicles (AV hook): their requests are carried out without safety checks where the
+  target lane exists (SUMO laneChangeMode 0); they make no changes of their own.
+
+The LC2013 accumulators are an approximation of SUMO's; ``notebooks/`` measures the gap.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, find_neighbours
+from zmerge_jax.road import lanes_adjacent
+from zmerge_jax.types import SimParams, VehicleControl, VehicleState
+
+
+class LaneChangeResult(NamedTuple):
+    direction: jax.Array         # (N,) int32 in {-1, 0, 1}, carried out this step
+    speed_gain_left: jax.Array   # (N,)
+    speed_gain_right: jax.Array  # (N,)
+    keep_right: jax.Array        # (N,)
+    merge_blocked: jax.Array     # (N,) bool
+
+
+def _take(values, nb: Neighbour, fill):
+    return jnp.where(nb.exists, values[jnp.maximum(nb.slot, 0)], fill)
+
+
+def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour):
+    """IDM speed after ``speed_gain_lookahead`` seconds behind ``leader`` (constant acceleration)."""
+    d = params.driver
+    gap = _take(veh.x, leader, 0.0) - d.length - veh.x
+    v_l = _take(veh.v, leader, 0.0)
+    acc = idm.idm_acceleration(d, veh.v,
+                               jnp.where(leader.exists, gap, idm.FREE_ROAD_GAP),
+                               jnp.where(leader.exists, v_l, veh.v), v0,
+                               jnp.where(leader.exists, veh.min_gap, 0.0))
+    return jnp.clip(veh.v + acc * d.speed_gain_lookahead, 0.0, v0)
+
+
+def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour):
+    """LC2013's gap test against the target-lane leader and follower (gaps exclude minGap)."""
+    d = params.driver
+    lead_gap = _take(veh.x, leader, 0.0) - d.length - veh.x - veh.min_gap
+    lead_need = idm.secure_gap(d, veh.v, _take(veh.v, leader, 0.0)) / d.lc_assertive
+    foll_x = _take(veh.x, follower, 0.0)
+    foll_v = _take(veh.v, follower, 0.0)
+    foll_gap = veh.x - d.length - foll_x - _take(veh.min_gap, follower, 0.0)
+    foll_need = idm.secure_gap(d, foll_v, veh.v) / d.lc_assertive
+    lead_ok = ~leader.exists | ((lead_gap >= lead_need) & (lead_gap >= 0.0))
+    foll_ok = ~follower.exists | ((foll_gap >= foll_need) & (foll_gap >= 0.0))
+    return lead_ok & foll_ok
+
+
+def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys,
+                 control: VehicleControl) -> LaneChangeResult:
+    """Decide this step's lane changes on the post-movement state (``sorted_keys`` matches ``veh``)."""
+    d, road = params.driver, params.road
+    dt = params.sim.step_length
+    num_lanes = layout.num_lanes
+    slots = jnp.arange(veh.x.shape[-1], dtype=jnp.int32)
+    lane, x = veh.lane, veh.x
+    v0 = idm.desired_speed(d, road.speed_limit)
+
+    left_lane, right_lane = lane + 1, lane - 1
+    left_adj = veh.active & lanes_adjacent(road, lane, left_lane, x, num_lanes)
+    right_adj = veh.active & lanes_adjacent(road, lane, right_lane, x, num_lanes)
+
+    own_lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane, veh.active)
+    l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, left_lane, left_adj)
+    r_lead, r_foll = find_neighbours(layout, sorted_keys, x, slots, right_lane, right_adj)
+
+    # --- desires -------------------------------------------------------------------------------
+    on_accel_lane = veh.active & (lane == 0) & (x >= road.merge_start)
+    strategic_left = on_accel_lane & left_adj
+    mainline = veh.active & (lane >= 1)
+    hv_right_ok = right_adj & (right_lane >= 1)  # HVs never move onto the acceleration lane
+
+    v_own = anticipated_speed(params, veh, v0, own_lead)
+    v_left = anticipated_speed(params, veh, v0, l_lead)
+    v_right = anticipated_speed(params, veh, v0, r_lead)
+    gain_left = jnp.where(mainline & left_adj,
+                          (v_left - v_own) / jnp.maximum(jnp.maximum(v_left, v_own), idm.NUMERICAL_EPS), 0.0)
+    gain_right = jnp.where(mainline & hv_right_ok,
+                           (v_right - v_own) / jnp.maximum(jnp.maximum(v_right, v_own), idm.NUMERICAL_EPS), 0.0)
+    decay = 0.5 ** dt
+    sg_left = jnp.where(gain_left > idm.NUMERICAL_EPS, veh.speed_gain_left + dt * gain_left,
+                        veh.speed_gain_left * decay)
+    sg_right = jnp.where(gain_right > idm.NUMERICAL_EPS, veh.speed_gain_right + dt * gain_right,
+                         veh.speed_gain_right * decay)
+    threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
+    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0)
+    speed_right = (sg_right > threshold) & (d.lc_speed_gain > 0)
+
+    r_gap = jnp.where(r_lead.exists, _take(x, r_lead, 0.0) - d.length - x, idm.FREE_ROAD_GAP)
+    free_time = r_gap / jnp.maximum(veh.v, idm.NUMERICAL_EPS)
+    right_acceptable = mainline & hv_right_ok & (v_right >= v_own)
+    keep_right = jnp.where(
+        right_acceptable,
+        veh.keep_right + dt * jnp.minimum(1.0, free_time / d.keep_right_acceptance_time) / d.keep_right_time,
+        0.0)
+    keep_right_go = keep_right * d.lc_keep_right >= 1.0
+
+    want_left = strategic_left | (mainline & left_adj & speed_left)
+    want_right = ~want_left & mainline & hv_right_ok & (speed_right | keep_right_go)
+
+    # --- safety and one change per gap ---------------------------------------------------------
+    safe_left = is_safe(params, veh, l_lead, l_foll)
+    safe_right = is_safe(params, veh, r_lead, r_foll)
+    hv = ~control.lane_change_mask
+    go_left = hv & want_left & safe_left
+    go_right = hv & want_right & safe_right
+    direction = jnp.where(go_left, 1, jnp.where(go_right, -1, 0)).astype(jnp.int32)
+
+    n = veh.x.shape[-1]
+    target_leader = jnp.where(go_left, jnp.where(l_lead.exists, l_lead.slot, n),
+                              jnp.where(r_lead.exists, r_lead.slot, n))
+    gap_id = jnp.where(direction != 0, (lane + direction) * (n + 1) + target_leader, num_lanes * (n + 1))
+    rank = layout.pack(jnp.zeros_like(lane), x, slots)  # downstream first; ties by slot
+    best = jnp.full((num_lanes * (n + 1) + 1,), -1, jnp.int32).at[gap_id].max(jnp.where(direction != 0, rank, -1))
+    direction = jnp.where(best[gap_id] == rank, direction, 0)
+
+    # --- controlled vehicles -------------------------------------------------------------------
+    req = jnp.clip(control.lane_change, -1, 1)
+    req_ok = veh.active & (req != 0) & jnp.where(req > 0, left_adj, right_adj)
+    direction = jnp.where(control.lane_change_mask, jnp.where(req_ok, req, 0), direction).astype(jnp.int32)
+
+    changed = direction != 0
+    blocked = strategic_left & hv & ~changed
+    zero = jnp.zeros_like(sg_left)
+    return LaneChangeResult(
+        direction=direction,
+        speed_gain_left=jnp.where(changed | ~veh.active, zero, sg_left),
+        speed_gain_right=jnp.where(changed | ~veh.active, zero, sg_right),
+        keep_right=jnp.where(changed | ~veh.active, zero, keep_right),
+        merge_blocked=blocked,
+    )
+

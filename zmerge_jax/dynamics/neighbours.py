@@ -1,0 +1,103 @@
+"""Leaders and followers by one sort of packed integer keys.
+
+A key packs (lane, quantised x, slot) into one int32, so one ascending sort orders the vehicles by
+lane and then by position, and ``searchsorted`` finds the leader and follower of any position in any
+lane. Measured here: XLA's CPU sort of 128 packed int32 keys is about 4x faster than a key-value sort
+of float keys (BENCHMARKS.md). Positions are quantised to 1/256 m; two vehicles of one lane that
+close overlap and are removed as a collision anyway.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+X_SCALE = 256.0  # quantisation steps per metre
+INACTIVE_KEY = 2 ** 31 - 1  # an empty slot; its lane field is >= num_lanes
+
+
+class KeyLayout(NamedTuple):
+    """Static bit layout of the packed keys for ``num_slots`` slots and ``num_lanes`` lanes."""
+
+    slot_bits: int
+    x_bits: int
+    num_lanes: int
+
+    @classmethod
+    def make(cls, num_slots: int, num_lanes: int) -> "KeyLayout":
+        slot_bits = max(1, math.ceil(math.log2(num_slots)))
+        lane_bits = max(1, math.ceil(math.log2(num_lanes + 1)))  # one code for "inactive"
+        x_bits = 31 - slot_bits - lane_bits
+        if x_bits < 16:
+            raise ValueError(f"too many slots ({num_slots}) or lanes ({num_lanes}) for int32 keys")
+        return cls(slot_bits, x_bits, num_lanes)
+
+    @property
+    def max_x(self) -> float:
+        return (2 ** self.x_bits - 1) / X_SCALE
+
+    def pack(self, lane, x, slot):
+        xq = jnp.clip(jnp.floor(x * X_SCALE), 0, 2 ** self.x_bits - 1).astype(jnp.int32)
+        return ((lane.astype(jnp.int32) << self.x_bits | xq) << self.slot_bits) | slot.astype(jnp.int32)
+
+    def keys(self, active, lane, x):
+        """(N,) unsorted keys; inactive slots get ``INACTIVE_KEY`` and sort last."""
+        slots = jnp.arange(active.shape[-1], dtype=jnp.int32)
+        return jnp.where(active, self.pack(lane, x, slots), INACTIVE_KEY)
+
+    def slot(self, key):
+        return key & (2 ** self.slot_bits - 1)
+
+    def lane(self, key):
+        return key >> (self.x_bits + self.slot_bits)
+
+
+def sort_keys(layout: KeyLayout, active, lane, x):
+    """(N,) ascending packed keys of the current arrangement."""
+    return jnp.sort(layout.keys(active, lane, x))
+
+
+class Neighbour(NamedTuple):
+    """Leader or follower in some lane, per querying slot."""
+
+    slot: jax.Array    # (Q,) int32, -1 if none
+    exists: jax.Array  # (Q,) bool
+
+
+def find_neighbours(layout: KeyLayout, sorted_keys, x, self_slot, target_lane, valid):
+    """Leader (first vehicle ahead) and follower (first behind) of position ``x`` in ``target_lane``.
+
+    ``self_slot`` is excluded (for queries in the own lane). Queries where ``valid`` is False return
+    no neighbour. All arguments broadcast to (Q,); returns ``(leader, follower)``.
+    """
+    n = sorted_keys.shape[-1]
+    target = jnp.clip(target_lane, 0, layout.num_lanes - 1)
+    # Query: the largest key at this (lane, xq); everything at or behind x sorts before it.
+    query = layout.pack(target, x, jnp.full_like(self_slot, 2 ** layout.slot_bits - 1))
+    pos = jnp.searchsorted(sorted_keys, query, side="right", method="scan_unrolled")
+    lead_key = sorted_keys[jnp.clip(pos, 0, n - 1)]
+    lead_ok = valid & (pos < n) & (layout.lane(lead_key) == target)
+    # Follower: the entry before the query, skipping self.
+    f1 = sorted_keys[jnp.clip(pos - 1, 0, n - 1)]
+    f1_is_self = layout.slot(f1) == self_slot
+    fpos = jnp.where(f1_is_self, pos - 2, pos - 1)
+    f_key = sorted_keys[jnp.clip(fpos, 0, n - 1)]
+    foll_ok = valid & (fpos >= 0) & (layout.lane(f_key) == target)
+    leader = Neighbour(jnp.where(lead_ok, layout.slot(lead_key), -1), lead_ok)
+    follower = Neighbour(jnp.where(foll_ok, layout.slot(f_key), -1), foll_ok)
+    return leader, follower
+
+
+def compact(sorted_keys, keep):
+    """Drop the entries of ``sorted_keys`` where ``keep`` is False, keeping the order (stable partition).
+
+    ``keep`` is in sorted order. Returns keys of the same shape, dropped entries as ``INACTIVE_KEY`` at the end.
+    """
+    n = sorted_keys.shape[-1]
+    kept = jnp.cumsum(keep) - 1
+    pos = jnp.where(keep, kept, n - 1)
+    out = jnp.full_like(sorted_keys, INACTIVE_KEY)
+    # Dropped entries all write INACTIVE_KEY to the last position; kept ones to their rank.
+    return out.at[pos].set(jnp.where(keep, sorted_keys, INACTIVE_KEY), mode="drop")

@@ -1,0 +1,108 @@
+"""The DESIGN.md metrics, one definition for the fast simulator and the SUMO twin.
+
+Per step, ``step_metrics`` reduces one environment's arrays to a dict of scalars (sums and counts,
+so that they add up exactly over environments and steps); ``summarize`` turns the totals into the
+reported figures. Definitions (written down once, also in docs/metrics.md):
+
+- average speed: mean speed over all vehicle-steps on the segment (m/s);
+- collision rate: % of inserted AVs removed by a collision (and the count of all vehicles removed);
+- ramp success rate: % of resolved ramp vehicles that reached lane 1 without having stopped on the
+  acceleration lane (speed below ``stop_speed``) and without colliding; a ramp vehicle still on lane 0
+  at the end is unresolved and not counted;
+- queue length: the number of consecutive vehicles below ``queue_speed`` counted upstream from the
+  most downstream vehicle of a zone; the acceleration lane (lane 0, merge_start..accel_lane_end) and the
+  mainline in the pre-merging zone (warmup_end..merge_start, summed over the mainline lanes);
+- outflow: vehicles leaving at x = length per hour; backlog: arrivals still waiting for insertion;
+- comfort: mean |a|, share of vehicle-steps with |a| above ``comfort_accel`` and ``acceptable_accel``,
+  mean |jerk| over vehicles present in both steps.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from zmerge_jax.types import SimParams, SimState, StepEvents, VehicleState
+
+
+def zone_queue(veh: VehicleState, lane, lo, hi, queue_speed):
+    """Queue in ``lane`` over [lo, hi]: slow vehicles downstream of the most downstream fast one."""
+    in_zone = veh.active & (veh.lane == lane) & (veh.x >= lo) & (veh.x <= hi)
+    slow = veh.v < queue_speed
+    x_fast = jnp.max(jnp.where(in_zone & ~slow, veh.x, -jnp.inf))
+    return jnp.sum(in_zone & slow & (veh.x > x_fast))
+
+
+def queue_lengths(params: SimParams, veh: VehicleState, num_lanes: int):
+    """(acceleration-lane queue, pre-merging-zone mainline queue), vehicles."""
+    road, q = params.road, params.metrics.queue_speed
+    accel_q = zone_queue(veh, 0, road.merge_start, road.accel_lane_end, q)
+    pre_q = sum(zone_queue(veh, lane, road.warmup_end, road.merge_start, q) for lane in range(1, num_lanes))
+    return accel_q, pre_q
+
+
+def step_metrics(params: SimParams, prev: SimState, state: SimState, events: StepEvents, num_lanes: int) -> dict:
+    """Scalars of one step of one environment (sums and counts)."""
+    veh, m = state.vehicles, params.metrics
+    act = veh.active
+    n_act = jnp.sum(act)
+    abs_a = jnp.abs(veh.accel)
+    both = act & prev.vehicles.active & ~events.inserted
+    jerk = jnp.abs(veh.accel - prev.vehicles.accel) / params.sim.step_length
+    accel_q, pre_q = queue_lengths(params, veh, num_lanes)
+    av = act & veh.is_av
+    return dict(
+        active=n_act,
+        speed_sum=jnp.sum(jnp.where(act, veh.v, 0.0)),
+        av_active=jnp.sum(av),
+        av_speed_sum=jnp.sum(jnp.where(av, veh.v, 0.0)),
+        abs_accel_sum=jnp.sum(jnp.where(act, abs_a, 0.0)),
+        above_comfort=jnp.sum(act & (abs_a > m.comfort_accel)),
+        above_acceptable=jnp.sum(act & (abs_a > m.acceptable_accel)),
+        jerk_sum=jnp.sum(jnp.where(both, jerk, 0.0)),
+        jerk_count=jnp.sum(both),
+        queue_accel=accel_q,
+        queue_premerge=pre_q,
+        backlog=jnp.sum(state.backlog),
+        exits=jnp.sum(events.exited),
+        collisions=jnp.sum(events.collided),
+        inserted=jnp.sum(events.inserted),
+        merges=jnp.sum(events.merged),
+        lane_changes=jnp.sum(events.lane_change != 0),
+    )
+
+
+def summarize(series: dict, final_counters: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
+    """Reported figures from per-step sums over environments (``series[k]``: (T,)) and final counters."""
+    s = {k: np.asarray(v, dtype=np.float64) for k, v in series.items()}
+    c = {k: float(np.sum(np.asarray(v))) for k, v in final_counters.items()}
+    veh_steps = s["active"].sum()
+    hours = num_envs * num_steps * step_length / 3600.0
+    resolved = c["ramp_success"] + c["ramp_failed"]
+
+    def ratio(a, b, scale=1.0):
+        return float(scale * a / b) if b > 0 else float("nan")
+
+    return {
+        "envs": num_envs,
+        "steps": num_steps,
+        "simulated_hours": hours,
+        "vehicle_steps": veh_steps,
+        "mean_vehicles_on_road": ratio(veh_steps, num_envs * num_steps),
+        "average_speed_mps": ratio(s["speed_sum"].sum(), veh_steps),
+        "av_average_speed_mps": ratio(s["av_speed_sum"].sum(), s["av_active"].sum()),
+        "collisions": c["collided"],
+        "av_collision_rate_pct": ratio(c["av_collided"], c["av_inserted"], 100.0),
+        "ramp_success_rate_pct": ratio(c["ramp_success"], resolved, 100.0),
+        "ramp_resolved": resolved,
+        "ramp_inserted": c["ramp_inserted"],
+        "queue_accel_lane_mean": ratio(s["queue_accel"].sum(), num_envs * num_steps),
+        "queue_premerge_mean": ratio(s["queue_premerge"].sum(), num_envs * num_steps),
+        "outflow_veh_per_h": ratio(c["exited"], hours),
+        "inflow_veh_per_h": ratio(c["inserted"], hours),
+        "backlog_final_mean": ratio(s["backlog"][-1], num_envs),
+        "mean_abs_accel_mps2": ratio(s["abs_accel_sum"].sum(), veh_steps),
+        "share_above_comfort_pct": ratio(s["above_comfort"].sum(), veh_steps, 100.0),
+        "share_above_acceptable_pct": ratio(s["above_acceptable"].sum(), veh_steps, 100.0),
+        "mean_abs_jerk_mps3": ratio(s["jerk_sum"].sum(), s["jerk_count"].sum()),
+        "lane_changes_per_veh": ratio(c["lane_changes"], c["inserted"]),
+    }

@@ -1,0 +1,79 @@
+"""Jitted rollouts over many environments and steps: final state and per-step metrics.
+
+``rollout`` runs E environments for T steps in one ``lax.scan`` and returns per-step metrics of
+shape (E, T). ``ChunkedRollout`` runs the same in chunks of steps (one compiled chunk, reused), so a
+command line can show progress and keep only env-summed series and one environment's trajectory.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from zmerge_jax.metrics import step_metrics
+from zmerge_jax.simulator import Simulator
+from zmerge_jax.types import SimParams, SimState
+
+
+@struct.dataclass
+class Trajectory:
+    """One environment's vehicles per step, for space-time diagrams."""
+
+    x: jax.Array       # (T, N) m
+    v: jax.Array       # (T, N) m/s
+    lane: jax.Array    # (T, N) int32
+    active: jax.Array  # (T, N) bool
+
+
+def scan_steps(sim: Simulator, params: SimParams, state: SimState, key: jax.Array, num_steps: int,
+               record: bool = False):
+    """``num_steps`` steps of one environment; returns (final state, (metrics dict of (T,), Trajectory|None))."""
+    def body(s, k):
+        new, events = sim.step(k, s, params)
+        m = step_metrics(params, s, new, events, sim.num_lanes)
+        traj = Trajectory(new.vehicles.x, new.vehicles.v, new.vehicles.lane, new.vehicles.active) if record else None
+        return new, (m, traj)
+
+    return jax.lax.scan(body, state, jax.random.split(key, num_steps))
+
+
+@partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps", "params_batched"))
+def rollout(sim: Simulator, key: jax.Array, params: SimParams, num_envs: int, num_steps: int,
+            params_batched: bool = False):
+    """E environments from an empty road for T steps. ``params_batched``: params leaves carry a leading E axis.
+
+    Returns (final states with a leading E axis, metrics dict of (E, T) arrays).
+    """
+    p_axis = 0 if params_batched else None
+    key_reset, key_run = jax.random.split(key)
+    states = jax.vmap(sim.reset, in_axes=(0, p_axis))(jax.random.split(key_reset, num_envs), params)
+    run = jax.vmap(lambda p, s, k: scan_steps(sim, p, s, k, num_steps)[0:2], in_axes=(p_axis, 0, 0))
+    final, (metrics, _) = run(params, states, jax.random.split(key_run, num_envs))
+    return final, metrics
+
+
+class ChunkedRollout:
+    """E environments advanced ``chunk_steps`` at a time by one compiled function."""
+
+    def __init__(self, sim: Simulator, params: SimParams, num_envs: int, chunk_steps: int, record_env0: bool = False):
+        self.sim, self.params, self.num_envs, self.chunk_steps = sim, params, num_envs, chunk_steps
+        self.record_env0 = record_env0
+
+        def chunk(states, key):
+            def one(s, k):
+                return scan_steps(sim, params, s, k, chunk_steps, record=record_env0)
+            final, (m, traj) = jax.vmap(one)(states, jax.random.split(key, num_envs))
+            sums = {k: jnp.sum(v, axis=0) for k, v in m.items()}
+            traj0 = jax.tree.map(lambda a: a[0], traj) if record_env0 else None
+            return final, sums, traj0
+
+        self._chunk = jax.jit(chunk)
+        self._reset = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)))
+
+    def reset(self, key):
+        return self._reset(jax.random.split(key, self.num_envs), self.params)
+
+    def run_chunk(self, states, key):
+        return self._chunk(states, key)

@@ -1,0 +1,190 @@
+"""The fast merge-segment simulator: ``reset(key, params)`` and ``step(key, state, params, control)``.
+
+One step follows SUMO's order (SUMO_NOTES.md): every vehicle plans its speed on the previous
+state (synchronous update), all move (Euler), collisions are detected and removed, exits leave,
+lane changes run once, new arrivals are inserted where safe, and a second collision check follows
+the lane changes. Everything is jit-compiled, shapes are fixed (vehicle slots with an ``active``
+mask), and ``params`` is a pytree of float32 leaves, so any parameter can be vmapped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from zmerge_jax.config import Config
+from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.insertion import insert_arrivals
+from zmerge_jax.dynamics.lane_change import lane_changes
+from zmerge_jax.dynamics.neighbours import KeyLayout, compact, find_neighbours, sort_keys
+from zmerge_jax.road import lanes_adjacent
+from zmerge_jax.types import Counters, SimParams, SimState, StepEvents, VehicleControl, VehicleState, make_params
+
+
+@dataclass(frozen=True)
+class Simulator:
+    """Static half of the configuration (array sizes); the traced half is ``SimParams``."""
+
+    num_slots: int = 128
+    num_lanes: int = 3
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
+        sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes)
+        if cfg.road.length + 50.0 > sim.layout.max_x:
+            raise ValueError(f"road.length {cfg.road.length} too long for the packed keys (max {sim.layout.max_x:.0f} m)")
+        return sim, make_params(cfg)
+
+    @property
+    def layout(self) -> KeyLayout:
+        return KeyLayout.make(self.num_slots, self.num_lanes)
+
+    # ----------------------------------------------------------------------------------------------
+    def reset(self, key: jax.Array, params: SimParams) -> SimState:
+        """An empty road (traffic builds up from the warm-up zone). ``key`` is unused but kept for the API."""
+        del key
+        n = self.num_slots
+        zf = jnp.zeros((n,), jnp.float32)
+        zb = jnp.zeros((n,), bool)
+        zi = jnp.zeros((n,), jnp.int32)
+        veh = VehicleState(active=zb, vehicle_id=zi - 1, x=zf, v=zf, accel=zf, lane=zi, is_av=zb, from_ramp=zb,
+                           min_gap=zf + params.driver.min_gap, speed_gain_left=zf, speed_gain_right=zf,
+                           keep_right=zf, merge_blocked=zb, stopped=zb, lane_changes=zi, depart_step=zi)
+        z = jnp.zeros((), jnp.int32)
+        counters = Counters(**{name: z for name in Counters.__dataclass_fields__})
+        return SimState(vehicles=veh, sorted_keys=sort_keys(self.layout, veh.active, veh.lane, veh.x),
+                        backlog=jnp.zeros((self.num_lanes,), jnp.int32), step=z, next_id=z, counters=counters)
+
+    # ----------------------------------------------------------------------------------------------
+    def plan_speeds(self, params: SimParams, veh: VehicleState, sorted_keys, control: VehicleControl):
+        """Next speed of every slot from the current state (SUMO planMove + finalizeSpeed)."""
+        d, road = params.driver, params.road
+        dt = params.sim.step_length
+        layout = self.layout
+        slots = jnp.arange(self.num_slots, dtype=jnp.int32)
+        v, x, lane = veh.v, veh.x, veh.lane
+        v0 = idm.desired_speed(d, road.speed_limit)
+
+        lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane, veh.active)
+        left_ok = veh.active & lanes_adjacent(road, lane, lane + 1, x, self.num_lanes)
+        l_lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane + 1, left_ok)
+        right_ok = veh.active & (lane == 1) & lanes_adjacent(road, lane, lane - 1, x, self.num_lanes)
+        r_lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane - 1, right_ok)
+
+        def gap_to(nb):
+            return veh.x[jnp.maximum(nb.slot, 0)] - d.length - x
+
+        def speed_of(nb):
+            return veh.v[jnp.maximum(nb.slot, 0)]
+
+        v_follow = idm.follow_speed(d, v, gap_to(lead), speed_of(lead), lead.exists, v0, veh.min_gap, dt)
+        v_stop = jnp.where(lane == 0, idm.stop_speed(d, v, road.accel_lane_end - x, v0, dt), jnp.inf)
+        comfortable = v - d.decel * dt
+
+        # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
+        # A blocked merger does the same to slot in behind its target-lane leader.
+        v_left = jnp.maximum(idm.follow_speed(d, v, gap_to(l_lead), speed_of(l_lead), True, v0, veh.min_gap, dt),
+                             comfortable)
+        no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed)
+        follow_left = l_lead.exists & (no_pass | (veh.merge_blocked & (lane == 0)))
+        v_advice = jnp.where(follow_left, v_left, jnp.inf)
+
+        # Cooperation: a lane-1 vehicle lets a blocked merger ahead of it in, if it can brake comfortably.
+        merger_blocked = r_lead.exists & veh.merge_blocked[jnp.maximum(r_lead.slot, 0)]
+        v_coop = idm.follow_speed(d, v, gap_to(r_lead) - d.lc_cooperative_margin, speed_of(r_lead), True, v0,
+                                  veh.min_gap, dt)
+        coop = merger_blocked & (d.lc_cooperative > 0) & (v_coop >= v - d.lc_cooperative * d.decel * dt)
+        v_advice = jnp.minimum(v_advice, jnp.where(coop, v_coop, jnp.inf))
+
+        v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
+        v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
+        v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)
+        return jnp.where(veh.active, v_next, 0.0)
+
+    def detect_collisions(self, params: SimParams, veh: VehicleState, sorted_keys):
+        """(N,) bool: both vehicles of every consecutive same-lane pair whose gap is below factor x minGap."""
+        layout = self.layout
+        slot = layout.slot(sorted_keys)
+        lane = layout.lane(sorted_keys)
+        xs = veh.x[slot]
+        gap = xs[1:] - params.driver.length - xs[:-1]
+        same_lane = (lane[1:] == lane[:-1]) & (lane[1:] < self.num_lanes)
+        limit = params.sim.collision_min_gap_factor * veh.min_gap[slot[:-1]]
+        pair = same_lane & (gap < limit)
+        hit_sorted = jnp.concatenate([pair, jnp.zeros((1,), bool)]) | jnp.concatenate([jnp.zeros((1,), bool), pair])
+        hit_sorted = hit_sorted & (lane < self.num_lanes)
+        return jnp.zeros((self.num_slots,), bool).at[slot].max(hit_sorted)
+
+    # ----------------------------------------------------------------------------------------------
+    def step(self, key: jax.Array, state: SimState, params: SimParams,
+             control: VehicleControl | None = None) -> tuple[SimState, StepEvents]:
+        """Advance one step of ``params.sim.step_length`` seconds; returns the new state and its events."""
+        if control is None:
+            control = VehicleControl.none(self.num_slots)
+        layout = self.layout
+        d, road = params.driver, params.road
+        dt = params.sim.step_length
+        veh = state.vehicles
+
+        # 1. Movement (synchronous, Euler).
+        v_next = self.plan_speeds(params, veh, state.sorted_keys, control)
+        x_next = jnp.where(veh.active, veh.x + v_next * dt, veh.x)
+        accel = jnp.where(veh.active, (v_next - veh.v) / dt, 0.0)
+        veh = veh.replace(x=x_next, v=v_next, accel=accel)
+        # Order within a lane survives movement except where vehicles overlap (a collision).
+        moved_keys = layout.keys(veh.active, veh.lane, veh.x)[layout.slot(state.sorted_keys)]
+        moved_keys = jnp.where(state.sorted_keys == jnp.iinfo(jnp.int32).max, state.sorted_keys, moved_keys)
+        collided_move = self.detect_collisions(params, veh, moved_keys)
+        dead_end = veh.active & (veh.lane == 0) & (veh.x > road.accel_lane_end)
+        collided_move = collided_move | dead_end
+        exited = veh.active & (veh.lane >= 1) & (veh.x >= road.length) & ~collided_move
+        on_accel = veh.active & (veh.lane == 0) & (veh.x >= road.merge_start)
+        stopped = veh.stopped | (on_accel & (veh.v < params.metrics.stop_speed))
+        gone = collided_move | exited
+        veh = veh.replace(active=veh.active & ~gone, stopped=stopped)
+        keys = compact(moved_keys, ~gone[layout.slot(moved_keys)] & (layout.lane(moved_keys) < self.num_lanes))
+
+        # 2. Lane changes (once, after movement).
+        lc = lane_changes(params, layout, veh, keys, control)
+        new_lane = veh.lane + lc.direction
+        merged = veh.active & (veh.lane == 0) & (new_lane == 1)
+        veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
+                          keep_right=lc.keep_right, merge_blocked=lc.merge_blocked,
+                          lane_changes=veh.lane_changes + (lc.direction != 0))
+
+        # 3. Insertion of new arrivals (Poisson per lane, backlog, as fast as safe).
+        key_arrive, key_type = jax.random.split(key)
+        free = ~veh.active & ~state.vehicles.active
+        veh, backlog, inserted, arrivals, next_id = insert_arrivals(
+            key_arrive, key_type, params, veh, state.backlog, state.next_id, state.step, self.num_lanes, free)
+
+        # 4. Collision check after lane changes, on a fresh sort (kept for the next step).
+        keys = sort_keys(layout, veh.active, veh.lane, veh.x)
+        collided_lc = self.detect_collisions(params, veh, keys)
+        veh = veh.replace(active=veh.active & ~collided_lc)
+        keys = compact(keys, ~collided_lc[layout.slot(keys)] & (layout.lane(keys) < self.num_lanes))
+
+        collided = collided_move | collided_lc
+        merge_success = merged & ~veh.stopped & ~collided_lc
+        # Ramp vehicles that failed: removed by a collision before or in their merge step, or merged after stopping.
+        ramp_pending = veh.from_ramp & ((veh.lane == 0) | merged)
+        ramp_failed = (collided & ramp_pending) | (merged & veh.stopped & ~collided_lc)
+        c = state.counters
+        counters = Counters(
+            inserted=c.inserted + jnp.sum(inserted),
+            exited=c.exited + jnp.sum(exited),
+            collided=c.collided + jnp.sum(collided),
+            av_inserted=c.av_inserted + jnp.sum(inserted & veh.is_av),
+            av_collided=c.av_collided + jnp.sum(collided & veh.is_av),
+            ramp_inserted=c.ramp_inserted + jnp.sum(inserted & veh.from_ramp),
+            ramp_merged=c.ramp_merged + jnp.sum(merged),
+            ramp_success=c.ramp_success + jnp.sum(merge_success),
+            ramp_failed=c.ramp_failed + jnp.sum(ramp_failed),
+            lane_changes=c.lane_changes + jnp.sum(lc.direction != 0),
+        )
+        events = StepEvents(exited=exited, collided=collided, merged=merged, merge_success=merge_success,
+                            lane_change=lc.direction, inserted=inserted, arrivals=arrivals)
+        new_state = SimState(vehicles=veh, sorted_keys=keys, backlog=backlog, step=state.step + 1,
+                             next_id=next_id, counters=counters)
+        return new_state, events

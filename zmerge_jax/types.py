@@ -1,0 +1,188 @@
+"""Pure data: simulator parameters (vmappable pytrees) and state (fixed-shape vehicle slots).
+
+Shapes use N = vehicle slots per environment (static) and L = number of lanes (lane 0 = ramp and
+acceleration lane, lanes 1..L-1 = mainline, lane index + 1 = "left").
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from zmerge_jax.config import Config
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters: every number of the road, demand and driver as a float32 leaf, so any of them can be
+# vmapped like a PRNG key (demand sweeps, penetration-rate sweeps, driver calibration).
+# --------------------------------------------------------------------------------------------------
+@struct.dataclass
+class RoadParams:
+    length: jax.Array          # () m, x of the exit
+    warmup_end: jax.Array      # () m, start of the pre-merging zone
+    merge_start: jax.Array     # () m, merging point (MP)
+    accel_lane_end: jax.Array  # () m, dead end of lane 0
+    ramp_start: jax.Array      # () m, start of the on-ramp (lane 0)
+    speed_limit: jax.Array     # () m/s
+
+
+@struct.dataclass
+class TrafficParams:
+    mainline_flow: jax.Array     # () veh/h per mainline lane
+    ramp_flow: jax.Array         # () veh/h
+    penetration_rate: jax.Array  # () probability of an AV
+
+
+@struct.dataclass
+class DriverParams:
+    accel: jax.Array            # () m/s^2 IDM a
+    decel: jax.Array            # () m/s^2 IDM b
+    emergency_decel: jax.Array  # () m/s^2
+    tau: jax.Array              # () s IDM T
+    min_gap: jax.Array          # () m IDM s0 (initial per-vehicle value)
+    delta: jax.Array            # () IDM exponent
+    length: jax.Array           # () m
+    max_speed: jax.Array        # () m/s vType maxSpeed
+    speed_factor: jax.Array     # ()
+    lc_assertive: jax.Array
+    lc_speed_gain: jax.Array
+    lc_keep_right: jax.Array
+    lc_cooperative: jax.Array
+    lc_cooperative_margin: jax.Array       # m
+    speed_gain_threshold: jax.Array
+    speed_gain_lookahead: jax.Array        # s
+    keep_right_time: jax.Array             # s
+    keep_right_acceptance_time: jax.Array  # s
+    overtake_right: jax.Array              # () 0/1
+    congested_speed: jax.Array             # m/s
+
+
+@struct.dataclass
+class SimStepParams:
+    step_length: jax.Array               # () s
+    collision_min_gap_factor: jax.Array  # ()
+
+
+@struct.dataclass
+class MetricsParams:
+    queue_speed: jax.Array       # m/s
+    stop_speed: jax.Array        # m/s
+    comfort_accel: jax.Array     # m/s^2
+    acceptable_accel: jax.Array  # m/s^2
+
+
+@struct.dataclass
+class SimParams:
+    road: RoadParams
+    traffic: TrafficParams
+    driver: DriverParams
+    sim: SimStepParams
+    metrics: MetricsParams
+
+
+def make_params(cfg: Config) -> SimParams:
+    """Float32 parameter pytree of ``cfg`` (the traced half of the configuration)."""
+    return SimParams(
+        road=RoadParams(**_leafs_from(cfg.road, RoadParams, extra=dict(ramp_start=cfg.road.ramp_start))),
+        traffic=TrafficParams(**_leafs_from(cfg.traffic, TrafficParams)),
+        driver=DriverParams(**_leafs_from(cfg.driver, DriverParams)),
+        sim=SimStepParams(**_leafs_from(cfg.sim, SimStepParams)),
+        metrics=MetricsParams(**_leafs_from(cfg.metrics, MetricsParams)),
+    )
+
+
+def _leafs_from(section, cls, extra: dict | None = None) -> dict:
+    extra = extra or {}
+    out = {}
+    for f in dataclasses.fields(cls):
+        value = extra[f.name] if f.name in extra else getattr(section, f.name)
+        out[f.name] = jnp.asarray(float(value), dtype=jnp.float32)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# State
+# --------------------------------------------------------------------------------------------------
+@struct.dataclass
+class VehicleState:
+    """Fixed vehicle slots; a slot is meaningful only where ``active``."""
+
+    active: jax.Array            # (N,) bool
+    vehicle_id: jax.Array        # (N,) int32, unique within an environment, -1 when empty
+    x: jax.Array                 # (N,) m, front bumper along the mainline axis
+    v: jax.Array                 # (N,) m/s
+    accel: jax.Array             # (N,) m/s^2, realised in the last step
+    lane: jax.Array              # (N,) int32
+    is_av: jax.Array             # (N,) bool
+    from_ramp: jax.Array         # (N,) bool, entered on lane 0
+    min_gap: jax.Array           # (N,) m, IDM s0 of this vehicle (the AV gap action sets it)
+    speed_gain_left: jax.Array   # (N,) LC2013-like accumulated relative speed gain to the left
+    speed_gain_right: jax.Array  # (N,) ... to the right
+    keep_right: jax.Array        # (N,) accumulated keep-right desire
+    merge_blocked: jax.Array     # (N,) bool, wanted to merge last step but no safe gap
+    stopped: jax.Array           # (N,) bool, a ramp vehicle that stopped on the acceleration lane
+    lane_changes: jax.Array      # (N,) int32, lane changes so far
+    depart_step: jax.Array       # (N,) int32, step of insertion
+
+
+@struct.dataclass
+class Counters:
+    """Cumulative per-environment event counts (int32 scalars)."""
+
+    inserted: jax.Array
+    exited: jax.Array
+    collided: jax.Array        # vehicles removed by a collision
+    av_inserted: jax.Array
+    av_collided: jax.Array
+    ramp_inserted: jax.Array
+    ramp_merged: jax.Array     # ramp vehicles that reached lane 1
+    ramp_success: jax.Array    # ... without having stopped and without a collision in that step
+    ramp_failed: jax.Array     # ramp vehicles removed by a collision before/in their merge, or merged after stopping
+    lane_changes: jax.Array
+
+
+@struct.dataclass
+class SimState:
+    vehicles: VehicleState
+    sorted_keys: jax.Array  # (N,) int32, packed (lane, x, slot) keys in ascending order (cache of vehicles)
+    backlog: jax.Array      # (L,) int32, arrivals waiting for a safe insertion per lane
+    step: jax.Array         # () int32
+    next_id: jax.Array      # () int32
+    counters: Counters
+
+
+@struct.dataclass
+class VehicleControl:
+    """External control of vehicles (the AV hook). Where a mask is False, the HV models drive.
+
+    ``speed`` is the next-step speed, applied exactly (SUMO speedMode 32 + setSpeed);
+    ``lane_change`` is -1/0/+1 (right/none/left), carried out without safety checks
+    (SUMO laneChangeMode 0 + changeLane); where ``lane_change_mask`` is set the vehicle makes no lane
+    change of its own.
+    """
+
+    speed: jax.Array             # (N,) m/s
+    speed_mask: jax.Array        # (N,) bool
+    lane_change: jax.Array       # (N,) int32 in {-1, 0, 1}
+    lane_change_mask: jax.Array  # (N,) bool
+
+    @classmethod
+    def none(cls, num_slots: int) -> "VehicleControl":
+        z = jnp.zeros((num_slots,), jnp.float32)
+        b = jnp.zeros((num_slots,), bool)
+        return cls(speed=z, speed_mask=b, lane_change=jnp.zeros((num_slots,), jnp.int32), lane_change_mask=b)
+
+
+@struct.dataclass
+class StepEvents:
+    """What happened in one step, per slot (before slots are reused)."""
+
+    exited: jax.Array         # (N,) bool
+    collided: jax.Array       # (N,) bool
+    merged: jax.Array         # (N,) bool, ramp vehicle moved from lane 0 to lane 1
+    merge_success: jax.Array  # (N,) bool
+    lane_change: jax.Array    # (N,) int32 in {-1, 0, 1}
+    inserted: jax.Array       # (N,) bool, slot filled this step
+    arrivals: jax.Array       # (L,) int32 new arrivals this step

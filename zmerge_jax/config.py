@@ -98,7 +98,7 @@ class DriverConfig:
     keep_right_time: float = _f(5.0, 0.0, 100.0, lo_open=True, doc="seconds of a free right lane before returning right")
     keep_right_acceptance_time: float = _f(7.0, 0.0, 100.0, lo_open=True, doc="time gap ahead on the right lane counted as free, s")
     overtake_right: bool = _f(False, doc="allow passing slower left-lane leaders on the right")
-    congested_speed: float = _f(60.0 / 3.6, 0.0, 100.0, doc="below this speed passing on the right is allowed (SUMO), m/s")
+    congested_speed: float = _f(16.6667, 0.0, 100.0, doc="below this speed (60 km/h) passing on the right is allowed (SUMO), m/s")
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,39 @@ class Simulator:
         return SimState(vehicles=veh, sorted_keys=sort_keys(self.layout, veh.active, veh.lane, veh.x),
                         backlog=jnp.zeros((self.num_lanes,), jnp.int32), step=z, next_id=z, counters=counters)
 
+    def state_from_arrays(self, params: SimParams, x, v, lane, is_av=None, from_ramp=None, min_gap=None,
+                          accel=None) -> SimState:
+        """A state holding the given vehicles in the first slots (hand-built scenarios, SUMO snapshots).
+
+        ``x``, ``v``, ``lane`` (and the optional per-vehicle fields) are length-K sequences, K <= num_slots.
+        """
+        x = jnp.asarray(x, jnp.float32)
+        k = x.shape[0]
+        if k > self.num_slots:
+            raise ValueError(f"{k} vehicles do not fit {self.num_slots} slots")
+        pad = self.num_slots - k
+
+        def padded(values, default, dtype):
+            values = jnp.broadcast_to(jnp.asarray(default if values is None else values, dtype), (k,))
+            return jnp.concatenate([values, jnp.zeros((pad,), dtype)])
+
+        lane_arr = jnp.asarray(lane, jnp.int32)
+        state = self.reset(jax.random.PRNGKey(0), params)
+        veh = state.vehicles.replace(
+            active=padded(True, True, bool),
+            vehicle_id=jnp.concatenate([jnp.arange(k, dtype=jnp.int32), jnp.full((pad,), -1, jnp.int32)]),
+            x=padded(x, 0.0, jnp.float32), v=padded(v, 0.0, jnp.float32), lane=padded(lane_arr, 0, jnp.int32),
+            accel=padded(accel, 0.0, jnp.float32),
+            is_av=padded(is_av, False, bool),
+            from_ramp=padded(from_ramp if from_ramp is not None else lane_arr == 0, False, bool),
+            min_gap=jnp.concatenate([jnp.broadcast_to(jnp.asarray(params.driver.min_gap if min_gap is None else min_gap,
+                                                                  jnp.float32), (k,)),
+                                     jnp.full((pad,), params.driver.min_gap, jnp.float32)]),
+        )
+        keys = sort_keys(self.layout, veh.active, veh.lane, veh.x)
+        return state.replace(vehicles=veh, sorted_keys=keys, next_id=jnp.asarray(k, jnp.int32),
+                             counters=state.counters.replace(inserted=jnp.asarray(k, jnp.int32)))
+
     # ----------------------------------------------------------------------------------------------
     def plan_speeds(self, params: SimParams, veh: VehicleState, sorted_keys, control: VehicleControl):
         """Next speed of every slot from the current state (SUMO planMove + finalizeSpeed)."""
@@ -68,9 +101,7 @@ class Simulator:
 
         lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane, veh.active)
         left_ok = veh.active & lanes_adjacent(road, lane, lane + 1, x, self.num_lanes)
-        l_lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane + 1, left_ok)
-        right_ok = veh.active & (lane == 1) & lanes_adjacent(road, lane, lane - 1, x, self.num_lanes)
-        r_lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane - 1, right_ok)
+        l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, lane + 1, left_ok)
 
         def gap_to(nb):
             return veh.x[jnp.maximum(nb.slot, 0)] - d.length - x
@@ -90,12 +121,15 @@ class Simulator:
         follow_left = l_lead.exists & (no_pass | (veh.merge_blocked & (lane == 0)))
         v_advice = jnp.where(follow_left, v_left, jnp.inf)
 
-        # Cooperation: a lane-1 vehicle lets a blocked merger ahead of it in, if it can brake comfortably.
-        merger_blocked = r_lead.exists & veh.merge_blocked[jnp.maximum(r_lead.slot, 0)]
-        v_coop = idm.follow_speed(d, v, gap_to(r_lead) - d.lc_cooperative_margin, speed_of(r_lead), True, v0,
-                                  veh.min_gap, dt)
-        coop = merger_blocked & (d.lc_cooperative > 0) & (v_coop >= v - d.lc_cooperative * d.decel * dt)
-        v_advice = jnp.minimum(v_advice, jnp.where(coop, v_coop, jnp.inf))
+        # Cooperation (LC2013 informFollower): a blocked merger asks its target-lane follower to make room;
+        # the follower brakes towards following the merger, at most lc_cooperative x its comfortable decel.
+        f = jnp.maximum(l_foll.slot, 0)
+        asks = veh.merge_blocked & (lane == 0) & l_foll.exists & (d.lc_cooperative > 0)
+        gap_f = x - d.length - veh.x[f] - d.lc_cooperative_margin
+        v_yield = idm.follow_speed(d, veh.v[f], gap_f, v, True, v0, veh.min_gap[f], dt)
+        v_yield = jnp.maximum(v_yield, veh.v[f] - d.lc_cooperative * d.decel * dt)
+        v_coop = jnp.full((self.num_slots,), jnp.inf).at[jnp.where(asks, f, self.num_slots)].min(v_yield, mode="drop")
+        v_advice = jnp.minimum(v_advice, v_coop)
 
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
         v_next = idm.finalize_speed(d, v, v_safe, v0, dt)

@@ -20,14 +20,33 @@ from zmerge_jax.types import SimParams, VehicleState
 SECONDS_PER_HOUR = 3600.0
 
 
-def max_insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):
-    """Largest v in [0, v0] with ``gap - s0 >= v T + v (v - v_tail) / (2 sqrt(a b))`` (v0 with no tail)."""
+INSERTION_SETTLE_ACCEL = 1.0  # m/s^2: SUMO stops iterating when one more IDM step changes v by < this x dt
+INSERTION_ITERATIONS = 40     # enough for every gap and leader speed (at most 28 seen on a 0-100 m grid)
+
+
+def insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):
+    """SUMO's departSpeed="max" for IDM (MSCFModel_IDM::insertionFollowSpeed, iterated).
+
+    Starting at v = v0: keep v if ``gap - s0 >= secure_gap(v, v_tail)``; otherwise take one IDM step
+    v2 = _v(v) and a second v3 = _v(v2); return v2 once v2 - v3 < 1 m/s^2 x dt, else repeat from v2.
+    ``gap`` is the bumper gap to the tail vehicle. With a backlog behind a slow tail this inserts at 0 m/s,
+    as SUMO does (an exact fit to 677 SUMO insertions, docs/model.md).
+    """
     d = params.driver
-    c = 2.0 * jnp.sqrt(d.accel * d.decel)
-    room = jnp.maximum(gap - d.min_gap, 0.0)
-    b = d.tau - v_tail / c
-    v_safe = 0.5 * c * (-b + jnp.sqrt(b * b + 4.0 * room / c))
-    return jnp.where(has_tail, jnp.clip(v_safe, 0.0, v0), v0)
+    dt = params.sim.step_length
+    room = gap - d.min_gap
+
+    def body(_, carry):
+        v, done = carry
+        secure = room >= idm.secure_gap(d, v, v_tail)
+        v2 = idm.idm_speed(d, v, gap, v_tail, v0, d.min_gap, dt)
+        v3 = idm.idm_speed(d, v2, gap, v_tail, v0, d.min_gap, dt)
+        settled = v2 - v3 < INSERTION_SETTLE_ACCEL * dt
+        v_new = jnp.where(done | secure, v, v2)
+        return v_new, done | secure | settled
+
+    v, _ = jax.lax.fori_loop(0, INSERTION_ITERATIONS, body, (jnp.broadcast_to(v0, gap.shape), ~has_tail))
+    return jnp.where(has_tail, v, v0)
 
 
 def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, backlog, next_id, step,
@@ -48,7 +67,7 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     has_tail = jnp.any(in_lane, axis=1)
     gap = veh.x[tail] - d.length - front
     v0 = idm.desired_speed(d, road.speed_limit)
-    speed = max_insertion_speed(params, gap, veh.v[tail], has_tail, v0)
+    speed = insertion_speed(params, gap, veh.v[tail], has_tail, v0)
     fits = ~has_tail | (gap >= d.min_gap)
     want = (backlog > 0) & fits
 

@@ -1,0 +1,148 @@
+"""Lane changing on hand-built states: strategic merges, safety, blocking at the dead end, mainline rules."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from zmerge_jax.dynamics.neighbours import sort_keys
+from zmerge_jax.types import VehicleControl
+
+KEY = jnp.zeros((2,), jnp.uint32)
+
+
+def run(small, params, state, steps, control=None):
+    _, _, step = small
+    history = []
+    for i in range(steps):
+        state, events = step(jax.random.PRNGKey(i), state, params, control)
+        history.append((state, events))
+    return state, history
+
+
+def test_ramp_vehicle_merges_into_a_safe_gap(small, quiet_params):
+    sim, _, _ = small
+    # Lane-1 leader 40 m ahead and follower 30 m behind, all at 20 m/s: both gaps exceed the secure gap (20 m).
+    state = sim.state_from_arrays(quiet_params, [230.0, 275.0, 195.0], [20.0, 20.0, 20.0], [0, 1, 1])
+    new, [(_, events)] = run(small, quiet_params, state, 1)
+    assert int(new.vehicles.lane[0]) == 1
+    assert bool(events.merged[0]) and bool(events.merge_success[0])
+    assert int(new.counters.ramp_success) == 1 and int(new.counters.ramp_failed) == 0
+
+
+def test_ramp_vehicle_does_not_merge_into_an_unsafe_gap(small, quiet_params):
+    sim, _, _ = small
+    for follower_x, leader_x in [(210.0, 275.0),   # follower gap 12.5 m < secure gap 20 m
+                                 (195.0, 245.0)]:  # leader gap 7.5 m < 20 m
+        state = sim.state_from_arrays(quiet_params, [230.0, leader_x, follower_x], [20.0] * 3, [0, 1, 1])
+        new, [(_, events)] = run(small, quiet_params, state, 1)
+        assert int(new.vehicles.lane[0]) == 0
+        assert bool(new.vehicles.merge_blocked[0]) and not bool(events.merged[0])
+
+
+def test_blocked_merger_stops_before_the_dead_end_and_merges_when_a_gap_opens(small, quiet_params):
+    sim, _, _ = small
+    queue_x = np.arange(205.0, 320.0, 7.5)  # a standing queue on lane 1, bumper gaps 2.5 m
+    x = np.concatenate([[255.0], queue_x])
+    v = np.concatenate([[12.0], np.zeros_like(queue_x)])
+    lane = np.concatenate([[0], np.ones_like(queue_x, dtype=int)])
+    state = sim.state_from_arrays(quiet_params, x, v, lane)
+    n = sim.num_slots
+    hold = VehicleControl.none(n).replace(speed_mask=jnp.arange(n) >= 1)  # hold the queue at 0 m/s
+    state, history = run(small, quiet_params, state, 150, hold)
+    xs = np.array([float(s.vehicles.x[0]) for s, _ in history])
+    lanes = np.array([int(s.vehicles.lane[0]) for s, _ in history])
+    assert (lanes == 0).all()                       # never squeezed in
+    assert xs.max() <= 300.0                        # never past the dead end
+    assert float(state.vehicles.v[0]) < 0.01 and bool(state.vehicles.stopped[0])
+    assert int(state.counters.collided) == 0
+    # Open a gap beside it: drop the queued cars within 12 m of it.
+    veh = state.vehicles
+    gone = (veh.lane == 1) & (jnp.abs(veh.x - veh.x[0]) < 12.0)
+    veh = veh.replace(active=veh.active & ~gone)
+    state = state.replace(vehicles=veh, sorted_keys=sort_keys(sim.layout, veh.active, veh.lane, veh.x))
+    state, history = run(small, quiet_params, state, 5, hold)
+    assert int(state.vehicles.lane[0]) == 1
+    merged = [bool(e.merged[0]) for _, e in history]
+    assert any(merged)
+    # It had stopped first, so it counts as a failed ramp vehicle, not a success.
+    assert int(state.counters.ramp_failed) == 1 and int(state.counters.ramp_success) == 0
+
+
+def test_blocked_merger_beside_a_moving_stream_stops_and_never_passes_the_dead_end(full):
+    sim, params, _ = full
+    # A dense stream held at 30 m/s on the mainline never leaves a secure gap for a slow merger.
+    params = params.replace(traffic=params.traffic.replace(mainline_flow=jnp.float32(20000.0),
+                                                           ramp_flow=jnp.float32(0.0)))
+    x = np.concatenate([[240.0], np.arange(10.0, 320.0, 10.0)])
+    lane = np.concatenate([[0], np.ones(31, dtype=int)])
+    v = np.concatenate([[5.0], np.full(31, 30.0)])
+    state = sim.state_from_arrays(params, x, v, lane)
+    n = sim.num_slots
+    hold = VehicleControl.none(n).replace(speed=jnp.full((n,), 30.0), speed_mask=jnp.arange(n) >= 1)
+    state, history = run(full, params, state, 250, hold)
+    xs = np.array([float(s.vehicles.x[0]) for s, _ in history])
+    assert all(int(s.vehicles.lane[0]) == 0 for s, _ in history)
+    # It brakes to fall in behind the cars beside it (LC2013) and comes to a stop on the acceleration lane.
+    assert xs.max() <= 300.0 and float(state.vehicles.v[0]) < 0.01 and bool(state.vehicles.stopped[0])
+    assert int(state.counters.collided) == 0
+
+
+def test_only_the_most_downstream_of_two_mergers_takes_one_gap(small, quiet_params):
+    sim, _, _ = small
+    state = sim.state_from_arrays(quiet_params, [250.0, 235.0], [20.0, 20.0], [0, 0])
+    new, _ = run(small, quiet_params, state, 1)
+    assert [int(new.vehicles.lane[0]), int(new.vehicles.lane[1])] == [1, 0]
+
+
+def test_no_lane_change_onto_the_acceleration_lane_from_the_mainline(small, quiet_params):
+    sim, _, _ = small
+    # A fast lane-1 car stuck behind a slow one, lane 2 blocked beside it, the acceleration lane empty.
+    x = [205.0, 225.0, 200.0, 212.0, 224.0, 236.0]
+    v = [25.0, 3.0, 3.0, 3.0, 3.0, 3.0]
+    lane = [1, 1, 2, 2, 2, 2]
+    state = sim.state_from_arrays(quiet_params, x, v, lane)
+    _, history = run(small, quiet_params, state, 60)
+    for s, _ in history:
+        on_lane0 = np.asarray(s.vehicles.active) & (np.asarray(s.vehicles.lane) == 0)
+        assert not on_lane0.any()
+
+
+def test_speed_gain_left_and_keep_right(small, quiet_params):
+    sim, _, _ = small
+    # Behind a slow car with a free left lane: changes left within a few seconds.
+    state = sim.state_from_arrays(quiet_params, [20.0, 60.0], [25.0, 8.0], [1, 1])
+    _, history = run(small, quiet_params, state, 40)
+    assert any(int(s.vehicles.lane[0]) == 2 for s, _ in history)
+    # Alone on the left lane: returns right after roughly keep_right_time.
+    state = sim.state_from_arrays(quiet_params, [20.0], [30.0], [2])
+    _, history = run(small, quiet_params, state, 100)
+    lanes = [int(s.vehicles.lane[0]) for s, _ in history]
+    first_right = lanes.index(1)
+    assert 30 <= first_right <= 80  # 5 s of a free right lane at dt = 0.1 s
+
+
+def test_no_overtaking_on_the_right(small, quiet_params):
+    sim, _, step = small
+    state = sim.state_from_arrays(quiet_params, [60.0, 75.0], [30.0, 20.0], [1, 2])
+    new, _ = step(KEY, state, quiet_params)
+    allowed = quiet_params.replace(driver=quiet_params.driver.replace(overtake_right=jnp.float32(1.0)))
+    free, _ = step(KEY, state, allowed)
+    assert float(new.vehicles.v[0]) < 30.0 - 0.1      # brakes behind the slower left-lane car
+    assert float(free.vehicles.v[0]) >= 30.0          # with overtake_right it keeps its speed (or speeds up)
+
+
+def test_controlled_vehicles_follow_the_hook(small, quiet_params):
+    sim, _, step = small
+    n = sim.num_slots
+    # An AV on lane 1 asked to go left beside a car (no safety check, laneChangeMode 0) and to hold 10 m/s.
+    state = sim.state_from_arrays(quiet_params, [100.0, 100.0], [20.0, 20.0], [1, 2], is_av=[True, False])
+    control = VehicleControl.none(n).replace(
+        speed=jnp.full((n,), 10.0), speed_mask=jnp.arange(n) == 0,
+        lane_change=jnp.ones((n,), jnp.int32), lane_change_mask=jnp.arange(n) == 0)
+    new, events = step(KEY, state, quiet_params, control)
+    assert float(events.lane_change[0]) == 1
+    # The forced change overlaps the car beside it: both are removed as a collision.
+    assert bool(events.collided[0]) and bool(events.collided[1])
+    assert int(new.counters.av_collided) == 1 and int(new.counters.collided) == 2
+    state = sim.state_from_arrays(quiet_params, [100.0], [20.0], [1], is_av=[True])
+    new, _ = step(KEY, state, quiet_params, control)
+    assert float(new.vehicles.v[0]) == 10.0 and int(new.vehicles.lane[0]) == 2

@@ -1,0 +1,141 @@
+"""Command line: ``zmerge simulate --config configs/default.yaml --envs E --steps N [--json] [--plot DIR]``."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from zmerge_jax.config import ConfigError, load_config
+
+DEFAULT_CONFIG = "configs/default.yaml"
+
+
+def _positive_int(name):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {value}")
+        return value
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="zmerge", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sim = sub.add_parser("simulate", help="run the fast simulator and print a metrics summary")
+    sim.add_argument("--config", default=DEFAULT_CONFIG, help="YAML config (default: %(default)s)")
+    sim.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config key, e.g. --set traffic.penetration_rate=0.4 (repeatable)")
+    sim.add_argument("--envs", type=_positive_int("--envs"), default=64, help="parallel environments")
+    sim.add_argument("--steps", type=_positive_int("--steps"), default=3000, help="steps of dt per environment")
+    sim.add_argument("--seed", type=int, default=None, help="PRNG seed (default: config seed)")
+    sim.add_argument("--chunk", type=_positive_int("--chunk"), default=250, help="steps per compiled chunk")
+    sim.add_argument("--json", action="store_true", help="print the summary as JSON")
+    sim.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                     help="write space_time.png and speed.png into DIR")
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def cmd_simulate(args) -> int:
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from zmerge_jax.metrics import summarize
+    from zmerge_jax.rollout import ChunkedRollout
+    from zmerge_jax.simulator import Simulator
+
+    cfg = load_config(args.config, args.overrides)
+    seed = cfg.seed if args.seed is None else args.seed
+    sim, params = Simulator.from_config(cfg)
+    chunk = min(args.chunk, args.steps)
+    num_chunks = math.ceil(args.steps / chunk)
+    runner = ChunkedRollout(sim, params, args.envs, chunk, record_env0=args.plot is not None)
+    key = jax.random.PRNGKey(seed)
+    key, key_reset = jax.random.split(key)
+    states = runner.reset(key_reset)
+    sums, trajs = [], []
+    t0 = time.perf_counter()
+    bar = tqdm(total=num_chunks * chunk, unit="step", disable=args.no_progress or args.json, file=sys.stderr,
+               desc=f"simulate {args.envs} envs")
+    for _ in range(num_chunks):
+        key, k = jax.random.split(key)
+        states, s, traj = runner.run_chunk(states, k)
+        sums.append(jax.device_get(s))
+        if traj is not None:
+            trajs.append(jax.device_get(traj))
+        bar.update(chunk)
+    bar.close()
+    wall = time.perf_counter() - t0
+    steps = num_chunks * chunk
+    series = {k: np.concatenate([s[k] for s in sums]) for k in sums[0]}
+    counters = {f.name: np.asarray(getattr(states.counters, f.name)) for f in dataclasses.fields(states.counters)}
+    summary = summarize(series, counters, args.envs, steps, cfg.sim.step_length)
+    summary["wall_s"] = wall
+    summary["vehicle_steps_per_s"] = summary["vehicle_steps"] / wall
+    summary["config"] = str(args.config)
+    summary["overrides"] = list(args.overrides)
+    if args.plot is not None:
+        from zmerge_jax.rollout import Trajectory
+        from zmerge_jax.viz import space_time_diagram, speed_over_time
+        args.plot.mkdir(parents=True, exist_ok=True)
+        traj = Trajectory(*(np.concatenate([getattr(t, f) for t in trajs]) for f in ("x", "v", "lane", "active")))
+        series["num_envs"] = args.envs
+        summary["plots"] = [str(space_time_diagram(traj, cfg.sim.step_length, cfg.road.speed_limit,
+                                                   cfg.road.num_lanes, args.plot / "space_time.png")),
+                            str(speed_over_time(series, cfg.sim.step_length, args.plot / "speed.png"))]
+    if args.json:
+        print(json.dumps(summary, indent=2, default=float))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+def format_summary(summary: dict) -> str:
+    rows = [
+        ("environments x steps", f"{summary['envs']} x {summary['steps']} ({summary['simulated_hours']:.1f} h simulated)"),
+        ("vehicles on the segment", f"{summary['mean_vehicles_on_road']:.1f} (mean per env)"),
+        ("average speed", f"{summary['average_speed_mps']:.2f} m/s"),
+        ("AV average speed", f"{summary['av_average_speed_mps']:.2f} m/s"),
+        ("collisions", f"{summary['collisions']:.0f} vehicles; AV collision rate {summary['av_collision_rate_pct']:.2f} %"),
+        ("ramp success rate", f"{summary['ramp_success_rate_pct']:.1f} % of {summary['ramp_resolved']:.0f} resolved"),
+        ("queue, acceleration lane", f"{summary['queue_accel_lane_mean']:.2f} vehicles"),
+        ("queue, pre-merging mainline", f"{summary['queue_premerge_mean']:.2f} vehicles"),
+        ("inflow / outflow", f"{summary['inflow_veh_per_h']:.0f} / {summary['outflow_veh_per_h']:.0f} veh/h per env"),
+        ("insertion backlog (end)", f"{summary['backlog_final_mean']:.1f} vehicles per env"),
+        ("|a| mean; > 1.47; > 2.12", f"{summary['mean_abs_accel_mps2']:.2f} m/s^2; {summary['share_above_comfort_pct']:.1f} %; "
+                                     f"{summary['share_above_acceptable_pct']:.1f} %"),
+        ("|jerk| mean", f"{summary['mean_abs_jerk_mps3']:.2f} m/s^3"),
+        ("lane changes per vehicle", f"{summary['lane_changes_per_veh']:.3f}"),
+        ("throughput", f"{summary['vehicle_steps_per_s'] / 1e6:.2f} M vehicle-steps/s ({summary['wall_s']:.1f} s wall, incl. compile)"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    lines = [f"{k:<{width}}  {v}" for k, v in rows]
+    if "plots" in summary:
+        lines.append(f"{'plots':<{width}}  {', '.join(summary['plots'])}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "simulate":
+            return cmd_simulate(args)
+    except ConfigError as err:
+        print(f"zmerge: config error: {err}", file=sys.stderr)
+        return 2
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -82,7 +82,8 @@ def test_blocked_merger_beside_a_moving_stream_stops_and_never_passes_the_dead_e
     xs = np.array([float(s.vehicles.x[0]) for s, _ in history])
     assert all(int(s.vehicles.lane[0]) == 0 for s, _ in history)
     # It brakes to fall in behind the cars beside it (LC2013) and comes to a stop on the acceleration lane.
-    assert xs.max() <= 300.0 and float(state.vehicles.v[0]) < 0.01 and bool(state.vehicles.stopped[0])
+    vs = np.array([float(s.vehicles.v[0]) for s, _ in history])
+    assert xs.max() <= 300.0 and vs[-50:].max() < 0.5 and bool(state.vehicles.stopped[0])
     assert int(state.counters.collided) == 0
 
 

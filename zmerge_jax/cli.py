@@ -109,6 +109,7 @@ def format_summary(summary: dict) -> str:
         ("ramp success rate", f"{summary['ramp_success_rate_pct']:.1f} % of {summary['ramp_resolved']:.0f} resolved"),
         ("queue, acceleration lane", f"{summary['queue_accel_lane_mean']:.2f} vehicles"),
         ("queue, pre-merging mainline", f"{summary['queue_premerge_mean']:.2f} vehicles"),
+        ("queue, on-ramp", f"{summary['queue_ramp_mean']:.2f} vehicles"),
         ("inflow / outflow", f"{summary['inflow_veh_per_h']:.0f} / {summary['outflow_veh_per_h']:.0f} veh/h per env"),
         ("insertion backlog (end)", f"{summary['backlog_final_mean']:.1f} vehicles per env"),
         ("|a| mean; > 1.47; > 2.12", f"{summary['mean_abs_accel_mps2']:.2f} m/s^2; {summary['share_above_comfort_pct']:.1f} %; "

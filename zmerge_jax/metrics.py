@@ -11,7 +11,8 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
   at the end is unresolved and not counted;
 - queue length: the number of consecutive vehicles below ``queue_speed`` counted upstream from the
   most downstream vehicle of a zone; the acceleration lane (lane 0, merge_start..accel_lane_end) and the
-  mainline in the pre-merging zone (warmup_end..merge_start, summed over the mainline lanes);
+  mainline in the pre-merging zone (warmup_end..merge_start, summed over the mainline lanes); also
+  reported: the on-ramp before the merging point (lane 0, ramp_start..merge_start);
 - outflow: vehicles leaving at x = length per hour; backlog: arrivals still waiting for insertion;
 - comfort: mean |a|, share of vehicle-steps with |a| above ``comfort_accel`` and ``acceptable_accel``,
   mean |jerk| over vehicles present in both steps.
@@ -33,11 +34,12 @@ def zone_queue(veh: VehicleState, lane, lo, hi, queue_speed):
 
 
 def queue_lengths(params: SimParams, veh: VehicleState, num_lanes: int):
-    """(acceleration-lane queue, pre-merging-zone mainline queue), vehicles."""
+    """(acceleration-lane queue, pre-merging-zone mainline queue, on-ramp queue), vehicles."""
     road, q = params.road, params.metrics.queue_speed
     accel_q = zone_queue(veh, 0, road.merge_start, road.accel_lane_end, q)
     pre_q = sum(zone_queue(veh, lane, road.warmup_end, road.merge_start, q) for lane in range(1, num_lanes))
-    return accel_q, pre_q
+    ramp_q = zone_queue(veh, 0, road.ramp_start, road.merge_start, q)
+    return accel_q, pre_q, ramp_q
 
 
 def step_metrics(params: SimParams, prev: SimState, state: SimState, events: StepEvents, num_lanes: int) -> dict:
@@ -48,7 +50,7 @@ def step_metrics(params: SimParams, prev: SimState, state: SimState, events: Ste
     abs_a = jnp.abs(veh.accel)
     both = act & prev.vehicles.active & ~events.inserted
     jerk = jnp.abs(veh.accel - prev.vehicles.accel) / params.sim.step_length
-    accel_q, pre_q = queue_lengths(params, veh, num_lanes)
+    accel_q, pre_q, ramp_q = queue_lengths(params, veh, num_lanes)
     av = act & veh.is_av
     return dict(
         active=n_act,
@@ -62,6 +64,7 @@ def step_metrics(params: SimParams, prev: SimState, state: SimState, events: Ste
         jerk_count=jnp.sum(both),
         queue_accel=accel_q,
         queue_premerge=pre_q,
+        queue_ramp=ramp_q,
         backlog=jnp.sum(state.backlog),
         exits=jnp.sum(events.exited),
         collisions=jnp.sum(events.collided),
@@ -97,6 +100,7 @@ def summarize(series: dict, final_counters: dict, num_envs: int, num_steps: int,
         "ramp_inserted": c["ramp_inserted"],
         "queue_accel_lane_mean": ratio(s["queue_accel"].sum(), num_envs * num_steps),
         "queue_premerge_mean": ratio(s["queue_premerge"].sum(), num_envs * num_steps),
+        "queue_ramp_mean": ratio(s["queue_ramp"].sum(), num_envs * num_steps),
         "outflow_veh_per_h": ratio(c["exited"], hours),
         "inflow_veh_per_h": ratio(c["inserted"], hours),
         "backlog_final_mean": ratio(s["backlog"][-1], num_envs),

@@ -114,15 +114,17 @@ class Simulator:
         comfortable = v - d.decel * dt
 
         # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
-        # A blocked merger does the same to slot in behind its target-lane leader.
+        # A blocked merger does the same to slot in behind its target-lane leader once that one is ahead
+        # (not while the two are side by side), braking at most comfortably.
         v_left = jnp.maximum(idm.follow_speed(d, v, gap_to(l_lead), speed_of(l_lead), True, v0, veh.min_gap, dt),
                              comfortable)
         no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed)
-        follow_left = l_lead.exists & (no_pass | (veh.merge_blocked & (lane == 0)))
+        follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & (no_pass | (veh.merge_blocked & (lane == 0)))
         v_advice = jnp.where(follow_left, v_left, jnp.inf)
 
         # Cooperation (LC2013 informFollower): a blocked merger asks its target-lane follower to make room;
-        # the follower brakes towards following the merger, at most lc_cooperative x its comfortable decel.
+        # the follower brakes towards following the merger (``lc_cooperative_margin`` behind it), at most at
+        # lc_cooperative x its comfortable deceleration.
         f = jnp.maximum(l_foll.slot, 0)
         asks = veh.merge_blocked & (lane == 0) & l_foll.exists & (d.lc_cooperative > 0)
         gap_f = x - d.length - veh.x[f] - d.lc_cooperative_margin

@@ -1,0 +1,72 @@
+"""JAX-ness: jitted step and rollout trace once; vmap over environments and params equals the unbatched call."""
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours, sort_keys
+from zmerge_jax.rollout import scan_steps
+
+STEPS = 60
+
+
+def test_step_traces_once(small):
+    sim, params, _ = small
+    step = jax.jit(chex.assert_max_traces(sim.step, n=1))
+    state = sim.reset(jax.random.PRNGKey(0), params)
+    for i in range(3):
+        state, _ = step(jax.random.PRNGKey(i), state, params)
+    other = params.replace(traffic=params.traffic.replace(penetration_rate=jnp.float32(0.7)))
+    step(jax.random.PRNGKey(9), state, other)  # new values, same shapes: no retrace
+
+
+def test_rollout_traces_once_and_vmap_equals_unbatched(small):
+    sim, params, _ = small
+
+    def run(p, key):
+        k0, k1 = jax.random.split(key)
+        return scan_steps(sim, p, sim.reset(k0, p), k1, STEPS)
+
+    batched = jax.jit(chex.assert_max_traces(lambda p, k: jax.vmap(run)(p, k), n=1))
+    single = jax.jit(run)
+    prs = jnp.array([0.0, 0.5, 1.0], jnp.float32)
+    flows = jnp.array([3600.0, 1800.0, 5000.0], jnp.float32)
+    stacked = jax.tree.map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), params)
+    stacked = stacked.replace(traffic=stacked.traffic.replace(penetration_rate=prs, mainline_flow=flows))
+    keys = jax.random.split(jax.random.PRNGKey(42), 3)
+    final_b, (metrics_b, _) = batched(stacked, keys)
+    batched(stacked, jax.random.split(jax.random.PRNGKey(43), 3))  # second call, no retrace
+    for e in range(3):
+        p_e = jax.tree.map(lambda a: a[e], stacked)
+        final_e, (metrics_e, _) = single(p_e, keys[e])
+        chex.assert_trees_all_close(jax.tree.map(lambda a: a[e], final_b), final_e, atol=1e-5)
+        chex.assert_trees_all_close(jax.tree.map(lambda a: a[e], metrics_b), metrics_e, atol=1e-4)
+    assert int(np.sum(np.asarray(final_b.counters.inserted))) > 0
+    chex.assert_tree_all_finite(final_b.vehicles.x)
+
+
+def test_neighbours_match_brute_force():
+    rng = np.random.default_rng(0)
+    n, lanes = 48, 3
+    layout = KeyLayout.make(n, lanes)
+    for _ in range(20):
+        active = rng.random(n) < 0.7
+        lane = rng.integers(0, lanes, n)
+        x = rng.uniform(0, 320, n)
+        keys = sort_keys(layout, jnp.asarray(active), jnp.asarray(lane), jnp.asarray(x, jnp.float32))
+        assert (np.diff(np.asarray(keys).astype(np.int64)) >= 0).all()
+        xq = np.floor(np.asarray(x, np.float32) * 256) / 256
+        for target_offset in (-1, 0, 1):
+            target = lane + target_offset
+            valid = active & (target >= 0) & (target < lanes)
+            lead, foll = find_neighbours(layout, keys, jnp.asarray(x, jnp.float32), jnp.arange(n), jnp.asarray(target),
+                                         jnp.asarray(valid))
+            for i in range(n):
+                others = [j for j in range(n) if active[j] and j != i and lane[j] == target[i]]
+                ahead = [j for j in others if xq[j] > xq[i]]
+                behind = [j for j in others if xq[j] <= xq[i]]
+                exp_lead = min(ahead, key=lambda j: xq[j]) if (valid[i] and ahead) else -1
+                exp_foll = max(behind, key=lambda j: (xq[j], j)) if (valid[i] and behind) else -1
+                assert int(lead.slot[i]) == exp_lead
+                if target_offset != 0:
+                    assert int(foll.slot[i]) == exp_foll

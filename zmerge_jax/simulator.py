@@ -17,7 +17,8 @@ from zmerge_jax.config import Config
 from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
-from zmerge_jax.dynamics.neighbours import KeyLayout, compact, find_neighbours, sort_keys
+from zmerge_jax.dynamics.neighbours import (KeyLayout, Neighbour, compact, find_neighbours, own_lane_neighbours,
+                                            sort_keys)
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents, VehicleControl, VehicleState, make_params
 
@@ -91,7 +92,10 @@ class Simulator:
 
     # ----------------------------------------------------------------------------------------------
     def plan_speeds(self, params: SimParams, veh: VehicleState, sorted_keys, control: VehicleControl):
-        """Next speed of every slot from the current state (SUMO planMove + finalizeSpeed)."""
+        """Next speed of every slot from the current state (SUMO planMove + finalizeSpeed).
+
+        Returns ``(v_next, leader, follower)``, the own-lane neighbours being those of ``sorted_keys``.
+        """
         d, road = params.driver, params.road
         dt = params.sim.step_length
         layout = self.layout
@@ -99,7 +103,8 @@ class Simulator:
         v, x, lane = veh.v, veh.x, veh.lane
         v0 = idm.desired_speed(d, road.speed_limit)
 
-        lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane, veh.active)
+        lead, foll = own_lane_neighbours(layout, sorted_keys)
+        free = idm.free_term(d, v, v0)
         left_ok = veh.active & lanes_adjacent(road, lane, lane + 1, x, self.num_lanes)
         l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, lane + 1, left_ok)
 
@@ -109,14 +114,14 @@ class Simulator:
         def speed_of(nb):
             return veh.v[jnp.maximum(nb.slot, 0)]
 
-        v_follow = idm.follow_speed(d, v, gap_to(lead), speed_of(lead), lead.exists, v0, veh.min_gap, dt)
-        v_stop = jnp.where(lane == 0, idm.stop_speed(d, v, road.accel_lane_end - x, v0, dt), jnp.inf)
+        v_follow = idm.follow_speed(d, v, gap_to(lead), speed_of(lead), lead.exists, v0, veh.min_gap, dt, free)
+        v_stop = jnp.where(lane == 0, idm.stop_speed(d, v, road.accel_lane_end - x, v0, dt, free), jnp.inf)
         comfortable = v - d.decel * dt
 
         # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
         # A blocked merger does the same to slot in behind its target-lane leader once that one is ahead
         # (not while the two are side by side), braking at most comfortably.
-        v_left = jnp.maximum(idm.follow_speed(d, v, gap_to(l_lead), speed_of(l_lead), True, v0, veh.min_gap, dt),
+        v_left = jnp.maximum(idm.follow_speed(d, v, gap_to(l_lead), speed_of(l_lead), True, v0, veh.min_gap, dt, free),
                              comfortable)
         no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed)
         follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & (no_pass | (veh.merge_blocked & (lane == 0)))
@@ -128,7 +133,7 @@ class Simulator:
         f = jnp.maximum(l_foll.slot, 0)
         asks = veh.merge_blocked & (lane == 0) & l_foll.exists & (d.lc_cooperative > 0)
         gap_f = x - d.length - veh.x[f] - d.lc_cooperative_margin
-        v_yield = idm.follow_speed(d, veh.v[f], gap_f, v, True, v0, veh.min_gap[f], dt)
+        v_yield = idm.follow_speed(d, veh.v[f], gap_f, v, True, v0, veh.min_gap[f], dt, free[f])
         v_yield = jnp.maximum(v_yield, veh.v[f] - d.lc_cooperative * d.decel * dt)
         v_coop = jnp.full((self.num_slots,), jnp.inf).at[jnp.where(asks, f, self.num_slots)].min(v_yield, mode="drop")
         v_advice = jnp.minimum(v_advice, v_coop)
@@ -136,21 +141,19 @@ class Simulator:
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
         v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
         v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)
-        return jnp.where(veh.active, v_next, 0.0)
+        return jnp.where(veh.active, v_next, 0.0), lead, foll
 
-    def detect_collisions(self, params: SimParams, veh: VehicleState, sorted_keys):
-        """(N,) bool: both vehicles of every consecutive same-lane pair whose gap is below factor x minGap."""
-        layout = self.layout
-        slot = layout.slot(sorted_keys)
-        lane = layout.lane(sorted_keys)
-        xs = veh.x[slot]
-        gap = xs[1:] - params.driver.length - xs[:-1]
-        same_lane = (lane[1:] == lane[:-1]) & (lane[1:] < self.num_lanes)
-        limit = params.sim.collision_min_gap_factor * veh.min_gap[slot[:-1]]
-        pair = same_lane & (gap < limit)
-        hit_sorted = jnp.concatenate([pair, jnp.zeros((1,), bool)]) | jnp.concatenate([jnp.zeros((1,), bool), pair])
-        hit_sorted = hit_sorted & (lane < self.num_lanes)
-        return jnp.zeros((self.num_slots,), bool).at[slot].max(hit_sorted)
+    def detect_collisions(self, params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour):
+        """(N,) bool: vehicles whose gap to their own-lane leader or follower is below factor x minGap.
+
+        ``leader``/``follower`` are the own-lane neighbours in an order that matches ``veh`` up to overlaps
+        (movement keeps the order within a lane until two vehicles overlap, which is what is detected).
+        """
+        length, factor = params.driver.length, params.sim.collision_min_gap_factor
+        li, fi = jnp.maximum(leader.slot, 0), jnp.maximum(follower.slot, 0)
+        hit_ahead = leader.exists & (veh.x[li] - length - veh.x < factor * veh.min_gap)
+        hit_behind = follower.exists & (veh.x - length - veh.x[fi] < factor * veh.min_gap[fi])
+        return veh.active & (hit_ahead | hit_behind)
 
     # ----------------------------------------------------------------------------------------------
     def step(self, key: jax.Array, state: SimState, params: SimParams,
@@ -164,14 +167,14 @@ class Simulator:
         veh = state.vehicles
 
         # 1. Movement (synchronous, Euler).
-        v_next = self.plan_speeds(params, veh, state.sorted_keys, control)
+        v_next, leader, follower = self.plan_speeds(params, veh, state.sorted_keys, control)
         x_next = jnp.where(veh.active, veh.x + v_next * dt, veh.x)
         accel = jnp.where(veh.active, (v_next - veh.v) / dt, 0.0)
         veh = veh.replace(x=x_next, v=v_next, accel=accel)
         # Order within a lane survives movement except where vehicles overlap (a collision).
         moved_keys = layout.keys(veh.active, veh.lane, veh.x)[layout.slot(state.sorted_keys)]
         moved_keys = jnp.where(state.sorted_keys == jnp.iinfo(jnp.int32).max, state.sorted_keys, moved_keys)
-        collided_move = self.detect_collisions(params, veh, moved_keys)
+        collided_move = self.detect_collisions(params, veh, leader, follower)
         dead_end = veh.active & (veh.lane == 0) & (veh.x > road.accel_lane_end)
         collided_move = collided_move | dead_end
         exited = veh.active & (veh.lane >= 1) & (veh.x >= road.length) & ~collided_move
@@ -197,7 +200,7 @@ class Simulator:
 
         # 4. Collision check after lane changes, on a fresh sort (kept for the next step).
         keys = sort_keys(layout, veh.active, veh.lane, veh.x)
-        collided_lc = self.detect_collisions(params, veh, keys)
+        collided_lc = self.detect_collisions(params, veh, *own_lane_neighbours(layout, keys))
         veh = veh.replace(active=veh.active & ~collided_lc)
         keys = compact(keys, ~collided_lc[layout.slot(keys)] & (layout.lane(keys) < self.num_lanes))
 

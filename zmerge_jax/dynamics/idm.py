@@ -23,34 +23,43 @@ def secure_gap(p: DriverParams, v, v_leader):
     return jnp.maximum(0.0, v * p.tau + v * (v - v_leader) / (2.0 * jnp.sqrt(p.accel * p.decel)))
 
 
-def idm_acceleration(p: DriverParams, v, gap, v_leader, v0, s0):
-    """a (1 - (v/v0)^delta - (s*/g)^2) with s* = s0 + max(0, v T + v dv / (2 sqrt(a b)))."""
+def free_term(p: DriverParams, v, v0):
+    """(v / v0)^delta: the free-road part of IDM, the same for every leader a vehicle looks at."""
+    return (v / jnp.maximum(v0, NUMERICAL_EPS)) ** p.delta
+
+
+def idm_acceleration(p: DriverParams, v, gap, v_leader, v0, s0, free=None):
+    """a (1 - (v/v0)^delta - (s*/g)^2) with s* = s0 + max(0, v T + v dv / (2 sqrt(a b))).
+
+    ``free`` may pass a precomputed ``free_term(p, v, v0)``.
+    """
     s_star = s0 + secure_gap(p, v, v_leader)
     g = jnp.maximum(gap, NUMERICAL_EPS)
-    return p.accel * (1.0 - (v / jnp.maximum(v0, NUMERICAL_EPS)) ** p.delta - (s_star / g) ** 2)
+    free = free_term(p, v, v0) if free is None else free
+    return p.accel * (1.0 - free - (s_star / g) ** 2)
 
 
-def idm_speed(p: DriverParams, v, gap, v_leader, v0, s0, dt):
+def idm_speed(p: DriverParams, v, gap, v_leader, v0, s0, dt, free=None):
     """SUMO's ``_v``: the next speed, max(0, v + acc dt), for a leader at bumper-to-bumper ``gap``."""
-    return jnp.maximum(0.0, v + idm_acceleration(p, v, gap, v_leader, v0, s0) * dt)
+    return jnp.maximum(0.0, v + idm_acceleration(p, v, gap, v_leader, v0, s0, free) * dt)
 
 
-def follow_speed(p: DriverParams, v, gap, v_leader, has_leader, v0, s0, dt):
+def follow_speed(p: DriverParams, v, gap, v_leader, has_leader, v0, s0, dt, free=None):
     """followSpeed for a leader where ``has_leader``, else freeSpeed (1e6 m gap, no minGap)."""
     return idm_speed(p, v,
                      jnp.where(has_leader, gap, FREE_ROAD_GAP),
                      jnp.where(has_leader, v_leader, v),
                      v0,
-                     jnp.where(has_leader, s0, 0.0), dt)
+                     jnp.where(has_leader, s0, 0.0), dt, free)
 
 
-def stop_speed(p: DriverParams, v, gap, v0, dt):
+def stop_speed(p: DriverParams, v, gap, v0, dt, free=None):
     """stopSpeed at a lane end ``gap`` ahead: a standing leader with no minGap; 0 below 1 cm.
 
     Also capped at ``gap / dt`` so that a vehicle never passes the lane end (SUMO does not let a
     vehicle run off a dead end; the IDM term alone lets a standing vehicle creep on at gap > 1 cm).
     """
-    v_idm = jnp.minimum(idm_speed(p, v, gap, 0.0, v0, 0.0, dt), jnp.maximum(gap, 0.0) / dt)
+    v_idm = jnp.minimum(idm_speed(p, v, gap, 0.0, v0, 0.0, dt, free), jnp.maximum(gap, 0.0) / dt)
     return jnp.where(gap < LANE_END_STOP_GAP, 0.0, v_idm)
 
 

@@ -21,7 +21,7 @@ SECONDS_PER_HOUR = 3600.0
 
 
 INSERTION_SETTLE_ACCEL = 1.0  # m/s^2: SUMO stops iterating when one more IDM step changes v by < this x dt
-INSERTION_ITERATIONS = 40     # enough for every gap and leader speed (at most 28 seen on a 0-100 m grid)
+INSERTION_ITERATIONS = 32     # enough for every gap and leader speed (at most 28 seen on a 0-400 m grid)
 
 
 def insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):

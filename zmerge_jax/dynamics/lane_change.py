@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
-from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, find_neighbours
+from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, find_neighbours, own_lane_neighbours
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
 
@@ -42,7 +42,7 @@ def _take(values, nb: Neighbour, fill):
     return jnp.where(nb.exists, values[jnp.maximum(nb.slot, 0)], fill)
 
 
-def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour):
+def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour, free=None):
     """IDM speed after ``speed_gain_lookahead`` seconds behind ``leader`` (constant acceleration)."""
     d = params.driver
     gap = _take(veh.x, leader, 0.0) - d.length - veh.x
@@ -50,7 +50,7 @@ def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbou
     acc = idm.idm_acceleration(d, veh.v,
                                jnp.where(leader.exists, gap, idm.FREE_ROAD_GAP),
                                jnp.where(leader.exists, v_l, veh.v), v0,
-                               jnp.where(leader.exists, veh.min_gap, 0.0))
+                               jnp.where(leader.exists, veh.min_gap, 0.0), free)
     return jnp.clip(veh.v + acc * d.speed_gain_lookahead, 0.0, v0)
 
 
@@ -82,7 +82,7 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     left_adj = veh.active & lanes_adjacent(road, lane, left_lane, x, num_lanes)
     right_adj = veh.active & lanes_adjacent(road, lane, right_lane, x, num_lanes)
 
-    own_lead, _ = find_neighbours(layout, sorted_keys, x, slots, lane, veh.active)
+    own_lead, _ = own_lane_neighbours(layout, sorted_keys)
     l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, left_lane, left_adj)
     r_lead, r_foll = find_neighbours(layout, sorted_keys, x, slots, right_lane, right_adj)
 
@@ -92,9 +92,10 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     mainline = veh.active & (lane >= 1)
     hv_right_ok = right_adj & (right_lane >= 1)  # HVs never move onto the acceleration lane
 
-    v_own = anticipated_speed(params, veh, v0, own_lead)
-    v_left = anticipated_speed(params, veh, v0, l_lead)
-    v_right = anticipated_speed(params, veh, v0, r_lead)
+    free = idm.free_term(d, veh.v, v0)
+    v_own = anticipated_speed(params, veh, v0, own_lead, free)
+    v_left = anticipated_speed(params, veh, v0, l_lead, free)
+    v_right = anticipated_speed(params, veh, v0, r_lead, free)
     gain_left = jnp.where(mainline & left_adj,
                           (v_left - v_own) / jnp.maximum(jnp.maximum(v_left, v_own), idm.NUMERICAL_EPS), 0.0)
     gain_right = jnp.where(mainline & hv_right_ok,

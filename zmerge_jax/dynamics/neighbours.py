@@ -101,3 +101,22 @@ def compact(sorted_keys, keep):
     out = jnp.full_like(sorted_keys, INACTIVE_KEY)
     # Dropped entries all write INACTIVE_KEY to the last position; kept ones to their rank.
     return out.at[pos].set(jnp.where(keep, sorted_keys, INACTIVE_KEY), mode="drop")
+
+
+def own_lane_neighbours(layout: KeyLayout, sorted_keys):
+    """(leader, follower) of every slot in its own lane, read off the sorted order (no search).
+
+    Returns two ``Neighbour`` of shape (N,); empty slots have none.
+    """
+    n = sorted_keys.shape[-1]
+    slot = layout.slot(sorted_keys)
+    lane = layout.lane(sorted_keys)
+    valid = lane < layout.num_lanes
+    same_next = jnp.concatenate([lane[1:] == lane[:-1], jnp.zeros((1,), bool)]) & valid
+    same_prev = jnp.concatenate([jnp.zeros((1,), bool), lane[1:] == lane[:-1]]) & valid
+    lead_sorted = jnp.where(same_next, jnp.roll(slot, -1), -1)
+    foll_sorted = jnp.where(same_prev, jnp.roll(slot, 1), -1)
+    target = jnp.where(valid, slot, n)
+    both = jnp.full((n, 2), -1, jnp.int32).at[target].set(jnp.stack([lead_sorted, foll_sorted], -1), mode="drop")
+    leader, follower = both[:, 0], both[:, 1]
+    return Neighbour(leader, leader >= 0), Neighbour(follower, follower >= 0)

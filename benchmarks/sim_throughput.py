@@ -1,0 +1,153 @@
+"""Fast-simulator throughput: HV traffic at the default demand for 1, 64, 1024 and 4096 environments.
+
+A vehicle-step is one vehicle on the road (an active slot) advanced by one step. Each size is warmed
+up first (compile + filling the road), then timed over ``--steps`` steps. Beside every measurement,
+in the same process, a *reference kernel* runs on the same states: a bare single-pass IDM step with the
+leader found by one packed-key sort and no lane changes, insertion or metrics. The ratio
+full/reference is what to compare across machines and days. ``--profile`` times each stage of the
+step separately (sort, movement planning, collision check, lane changes, insertion, metrics).
+
+    python benchmarks/sim_throughput.py [--envs 1 64 1024 4096] [--steps 500] [--json] [--profile]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from zmerge_jax.config import load_config  # noqa: E402
+from zmerge_jax.dynamics import idm  # noqa: E402
+from zmerge_jax.dynamics.neighbours import find_neighbours, sort_keys  # noqa: E402
+from zmerge_jax.rollout import ChunkedRollout  # noqa: E402
+from zmerge_jax.simulator import Simulator  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def reference_kernel(sim: Simulator, params, num_steps: int):
+    """Bare IDM on (lane, x)-sorted slots: the cost floor of any step that must find leaders."""
+    layout, d = sim.layout, params.driver
+    dt = params.sim.step_length
+    v0 = idm.desired_speed(d, params.road.speed_limit)
+
+    def one(veh):
+        def body(veh, _):
+            keys = sort_keys(layout, veh.active, veh.lane, veh.x)
+            slots = jnp.arange(sim.num_slots)
+            lead, _ = find_neighbours(layout, keys, veh.x, slots, veh.lane, veh.active)
+            li = jnp.maximum(lead.slot, 0)
+            v_safe = idm.follow_speed(d, veh.v, veh.x[li] - d.length - veh.x, veh.v[li], lead.exists, v0,
+                                      veh.min_gap, dt)
+            v_next = idm.finalize_speed(d, veh.v, v_safe, v0, dt)
+            # keep the road filled: wrap positions so the active count stays that of the input states
+            x = jnp.where(veh.active, jnp.mod(veh.x + v_next * dt, params.road.accel_lane_end), veh.x)
+            return veh.replace(x=x, v=v_next), jnp.sum(veh.active)
+        return jax.lax.scan(body, veh, None, length=num_steps)
+
+    return jax.jit(jax.vmap(one))
+
+
+def time_call(fn, *args, repeat=3):
+    jax.block_until_ready(fn(*args))  # compile / warm
+    best = float("inf")
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def profile_stages(sim: Simulator, params, states):
+    """Seconds per environment-step of each stage, each jitted and vmapped alone on the same states."""
+    from zmerge_jax.dynamics.insertion import insert_arrivals
+    from zmerge_jax.dynamics.lane_change import lane_changes
+    from zmerge_jax.metrics import step_metrics
+    from zmerge_jax.types import VehicleControl
+
+    n_envs = states.step.shape[0]
+    control = VehicleControl.none(sim.num_slots)
+    keys = jax.random.split(jax.random.PRNGKey(3), n_envs)
+    stages = {
+        "sort (packed int32 keys)": lambda s, k: sort_keys(sim.layout, s.vehicles.active, s.vehicles.lane, s.vehicles.x),
+        "plan speeds (3 neighbour searches + IDM)": lambda s, k: sim.plan_speeds(params, s.vehicles, s.sorted_keys, control),
+        "collision check": lambda s, k: sim.detect_collisions(params, s.vehicles, s.sorted_keys),
+        "lane changes (5 neighbour searches)": lambda s, k: lane_changes(params, sim.layout, s.vehicles, s.sorted_keys, control).direction,
+        "insertion": lambda s, k: insert_arrivals(k, k, params, s.vehicles, s.backlog, s.next_id, s.step,
+                                                  sim.num_lanes, ~s.vehicles.active)[1],
+        "metrics": lambda s, k: step_metrics(params, s, s, sim.step(k, s, params)[1], sim.num_lanes)["active"],
+        "full step": lambda s, k: sim.step(k, s, params)[0].vehicles.x,
+    }
+    out = {}
+    for name, fn in stages.items():
+        f = jax.jit(jax.vmap(fn))
+        dt, _ = time_call(f, states, keys, repeat=5)
+        out[name] = dt / n_envs
+    out["metrics"] -= out["full step"]  # that lambda includes a step
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    parser.add_argument("--steps", type=int, default=500, help="timed steps per size")
+    parser.add_argument("--warmup", type=int, default=600, help="steps to fill the road before timing")
+    parser.add_argument("--config", default=str(ROOT / "configs" / "default.yaml"))
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--profile", action="store_true", help="time each stage at the largest size")
+    args = parser.parse_args(argv)
+
+    cfg = load_config(args.config, ["traffic.penetration_rate=0.0"])
+    sim, params = Simulator.from_config(cfg)
+    rows = []
+    for n_envs in args.envs:
+        warm = ChunkedRollout(sim, params, n_envs, args.warmup)
+        states = warm.reset(jax.random.PRNGKey(0))
+        states, _, _ = warm.run_chunk(states, jax.random.PRNGKey(1))
+        timed = ChunkedRollout(sim, params, n_envs, args.steps)
+        dt, (_, sums, _) = time_call(timed.run_chunk, states, jax.random.PRNGKey(2))
+        veh_steps = float(np.sum(sums["active"]))
+        ref = reference_kernel(sim, params, args.steps)
+        dt_ref, (_, ref_active) = time_call(ref, states.vehicles)
+        ref_veh_steps = float(np.sum(ref_active))
+        row = dict(envs=n_envs, steps=args.steps, wall_s=dt,
+                   mean_active=veh_steps / (n_envs * args.steps),
+                   vehicle_steps_per_s=veh_steps / dt, env_steps_per_s=n_envs * args.steps / dt,
+                   reference_vehicle_steps_per_s=ref_veh_steps / dt_ref,
+                   ratio_to_reference=(veh_steps / dt) / (ref_veh_steps / dt_ref))
+        rows.append(row)
+        if not args.json:
+            print(f"envs {n_envs:5d}: {row['vehicle_steps_per_s'] / 1e6:6.2f} M vehicle-steps/s, "
+                  f"{row['env_steps_per_s']:9.0f} env-steps/s, {row['mean_active']:.1f} vehicles/env; "
+                  f"reference {row['reference_vehicle_steps_per_s'] / 1e6:.2f} M (ratio {row['ratio_to_reference']:.2f})",
+                  flush=True)
+    result = dict(benchmark="sim_throughput", date=time.strftime("%Y-%m-%d"), machine=machine(),
+                  jax=jax.__version__, config=args.config, rows=rows)
+    if args.profile:
+        prof = profile_stages(sim, params, states)
+        result["profile_us_per_env_step"] = {k: v * 1e6 for k, v in prof.items()}
+        if not args.json:
+            print(f"profile at {args.envs[-1]} envs (us per env-step, each stage alone):")
+            for k, v in prof.items():
+                print(f"  {k:45s} {v * 1e6:7.2f}")
+    if args.json:
+        print(json.dumps(result, indent=2))
+    return result
+
+
+def machine() -> str:
+    import os
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
+
+
+if __name__ == "__main__":
+    main()

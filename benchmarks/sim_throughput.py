@@ -13,10 +13,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
 from pathlib import Path
+
+if "--host-devices" in sys.argv:  # must be set before JAX starts
+    _n = sys.argv[sys.argv.index("--host-devices") + 1]
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_n}").strip()
 
 import jax
 import jax.numpy as jnp
@@ -77,22 +82,24 @@ def profile_stages(sim: Simulator, params, states):
     n_envs = states.step.shape[0]
     control = VehicleControl.none(sim.num_slots)
     keys = jax.random.split(jax.random.PRNGKey(3), n_envs)
+    events = jax.jit(jax.vmap(lambda s, k: sim.step(k, s, params)[1]))(states, keys)
     stages = {
-        "sort (packed int32 keys)": lambda s, k: sort_keys(sim.layout, s.vehicles.active, s.vehicles.lane, s.vehicles.x),
-        "plan speeds (3 neighbour searches + IDM)": lambda s, k: sim.plan_speeds(params, s.vehicles, s.sorted_keys, control),
-        "collision check": lambda s, k: sim.detect_collisions(params, s.vehicles, s.sorted_keys),
-        "lane changes (5 neighbour searches)": lambda s, k: lane_changes(params, sim.layout, s.vehicles, s.sorted_keys, control).direction,
-        "insertion": lambda s, k: insert_arrivals(k, k, params, s.vehicles, s.backlog, s.next_id, s.step,
-                                                  sim.num_lanes, ~s.vehicles.active)[1],
-        "metrics": lambda s, k: step_metrics(params, s, s, sim.step(k, s, params)[1], sim.num_lanes)["active"],
-        "full step": lambda s, k: sim.step(k, s, params)[0].vehicles.x,
+        "sort (packed int32 keys)": lambda s, k, e: sort_keys(sim.layout, s.vehicles.active, s.vehicles.lane,
+                                                             s.vehicles.x),
+        "plan speeds (own lane from the sort, 1 search, IDM)": lambda s, k, e: sim.plan_speeds(
+            params, s.vehicles, s.sorted_keys, control)[0],
+        "lane changes (2 searches)": lambda s, k, e: lane_changes(params, sim.layout, s.vehicles, s.sorted_keys,
+                                                                  control).direction,
+        "insertion (SUMO insertion speed, 32 iterations)": lambda s, k, e: insert_arrivals(
+            k, k, params, s.vehicles, s.backlog, s.next_id, s.step, sim.num_lanes, ~s.vehicles.active)[1],
+        "metrics": lambda s, k, e: step_metrics(params, s, s, e, sim.num_lanes),
+        "full step": lambda s, k, e: sim.step(k, s, params)[0].vehicles.x,
     }
     out = {}
     for name, fn in stages.items():
         f = jax.jit(jax.vmap(fn))
-        dt, _ = time_call(f, states, keys, repeat=5)
+        dt, _ = time_call(f, states, keys, events, repeat=5)
         out[name] = dt / n_envs
-    out["metrics"] -= out["full step"]  # that lambda includes a step
     return out
 
 
@@ -104,6 +111,9 @@ def main(argv=None):
     parser.add_argument("--config", default=str(ROOT / "configs" / "default.yaml"))
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--profile", action="store_true", help="time each stage at the largest size")
+    parser.add_argument("--host-devices", type=int, default=1,
+                        help="split the CPU into this many XLA devices and shard the environments over them")
+    parser.add_argument("--repeat", type=int, default=3, help="timed repetitions per size (best is kept)")
     args = parser.parse_args(argv)
 
     cfg = load_config(args.config, ["traffic.penetration_rate=0.0"])
@@ -114,12 +124,12 @@ def main(argv=None):
         states = warm.reset(jax.random.PRNGKey(0))
         states, _, _ = warm.run_chunk(states, jax.random.PRNGKey(1))
         timed = ChunkedRollout(sim, params, n_envs, args.steps)
-        dt, (_, sums, _) = time_call(timed.run_chunk, states, jax.random.PRNGKey(2))
+        dt, (_, sums, _) = time_call(timed.run_chunk, states, jax.random.PRNGKey(2), repeat=args.repeat)
         veh_steps = float(np.sum(sums["active"]))
         ref = reference_kernel(sim, params, args.steps)
-        dt_ref, (_, ref_active) = time_call(ref, states.vehicles)
+        dt_ref, (_, ref_active) = time_call(ref, states.vehicles, repeat=args.repeat)
         ref_veh_steps = float(np.sum(ref_active))
-        row = dict(envs=n_envs, steps=args.steps, wall_s=dt,
+        row = dict(envs=n_envs, devices=len(jax.devices()), steps=args.steps, wall_s=dt,
                    mean_active=veh_steps / (n_envs * args.steps),
                    vehicle_steps_per_s=veh_steps / dt, env_steps_per_s=n_envs * args.steps / dt,
                    reference_vehicle_steps_per_s=ref_veh_steps / dt_ref,

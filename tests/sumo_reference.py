@@ -30,3 +30,21 @@ def next_speed(v, v0, leader=None, lane_end_gap=None, s0=2.5, a=2.6, emergency=9
         v_safe = min(v_safe, stop)
     v_next = min(v + a * dt, v0, v_safe)
     return max(v_next, max(0.0, v - emergency * dt))
+
+
+def insertion_speed(gap, v_tail, v0=32.0, s0=2.5, a=2.6, b=4.5, tau=1.0, dt=0.1, settle_accel=1.0):
+    """SUMO's departSpeed="max" for IDM (MSCFModel_IDM::insertionFollowSpeed, iterated until it settles).
+
+    ``gap``: bumper gap to the last vehicle of the lane. From v = v0: keep v if gap - s0 covers the
+    secure gap; else one IDM step v2, a second v3; stop when v2 - v3 < settle_accel x dt, else repeat.
+    """
+    v = v0
+    for _ in range(1000):
+        if gap - s0 >= max(0.0, v * tau + v * (v - v_tail) / (2.0 * math.sqrt(a * b))):
+            return v
+        v2 = idm_v(v, gap, v_tail, v0, s0, a=a, b=b, tau=tau, dt=dt)
+        v3 = idm_v(v2, gap, v_tail, v0, s0, a=a, b=b, tau=tau, dt=dt)
+        if v2 - v3 < settle_accel * dt:
+            return v2
+        v = v2
+    return v

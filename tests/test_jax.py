@@ -32,7 +32,9 @@ def test_rollout_traces_once_and_vmap_equals_unbatched(small):
     prs = jnp.array([0.0, 0.5, 1.0], jnp.float32)
     flows = jnp.array([3600.0, 1800.0, 5000.0], jnp.float32)
     stacked = jax.tree.map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), params)
-    stacked = stacked.replace(traffic=stacked.traffic.replace(penetration_rate=prs, mainline_flow=flows))
+    taus = jnp.array([1.0, 1.5, 0.8], jnp.float32)
+    stacked = stacked.replace(traffic=stacked.traffic.replace(penetration_rate=prs, mainline_flow=flows),
+                              driver=stacked.driver.replace(tau=taus))
     keys = jax.random.split(jax.random.PRNGKey(42), 3)
     final_b, (metrics_b, _) = batched(stacked, keys)
     batched(stacked, jax.random.split(jax.random.PRNGKey(43), 3))  # second call, no retrace

@@ -10,6 +10,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from zmerge_jax.metrics import step_metrics
@@ -54,17 +55,33 @@ def rollout(sim: Simulator, key: jax.Array, params: SimParams, num_envs: int, nu
     return final, metrics
 
 
+def env_sharding(num_envs: int):
+    """Sharding of a leading environment axis over all local devices, or None with one device.
+
+    On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` gives one device per core.
+    """
+    devices = jax.devices()
+    if len(devices) < 2 or num_envs % len(devices):
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    return NamedSharding(Mesh(np.array(devices), ("env",)), PartitionSpec("env"))
+
+
 class ChunkedRollout:
-    """E environments advanced ``chunk_steps`` at a time by one compiled function."""
+    """E environments advanced ``chunk_steps`` at a time by one compiled function.
+
+    With several devices the environment batch is sharded over them (``env_sharding``).
+    """
 
     def __init__(self, sim: Simulator, params: SimParams, num_envs: int, chunk_steps: int, record_env0: bool = False):
         self.sim, self.params, self.num_envs, self.chunk_steps = sim, params, num_envs, chunk_steps
         self.record_env0 = record_env0
+        self.sharding = env_sharding(num_envs)
 
-        def chunk(states, key):
+        def chunk(states, env_keys):
             def one(s, k):
                 return scan_steps(sim, params, s, k, chunk_steps, record=record_env0)
-            final, (m, traj) = jax.vmap(one)(states, jax.random.split(key, num_envs))
+            final, (m, traj) = jax.vmap(one)(states, env_keys)
             sums = {k: jnp.sum(v, axis=0) for k, v in m.items()}
             traj0 = jax.tree.map(lambda a: a[0], traj) if record_env0 else None
             return final, sums, traj0
@@ -72,8 +89,14 @@ class ChunkedRollout:
         self._chunk = jax.jit(chunk)
         self._reset = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)))
 
+    def _env_keys(self, key):
+        keys = jax.random.split(key, self.num_envs)
+        return keys if self.sharding is None else jax.device_put(keys, self.sharding)
+
     def reset(self, key):
-        return self._reset(jax.random.split(key, self.num_envs), self.params)
+        states = self._reset(jax.random.split(key, self.num_envs), self.params)
+        return states if self.sharding is None else jax.device_put(states, self.sharding)
 
     def run_chunk(self, states, key):
-        return self._chunk(states, key)
+        """Advance ``chunk_steps``; returns (states, per-step metrics summed over envs, env 0's trajectory)."""
+        return self._chunk(states, self._env_keys(key))

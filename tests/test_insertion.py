@@ -1,0 +1,46 @@
+"""Insertion: SUMO's departSpeed="max" rule for IDM, Poisson arrivals and the backlog."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tests.sumo_reference import insertion_speed as reference_insertion_speed
+from zmerge_jax.dynamics.insertion import insertion_speed
+
+# Inserted speeds observed in SUMO 1.28 (sumo_validate/probe/insertion_fit.txt): getLeader gap (bumper gap
+# minus minGap), leader speed -> inserted speed.
+SUMO_OBSERVED = [(54.47, 29.44, 32.00), (1.91, 30.93, 11.15), (13.50, 14.97, 15.26), (13.87, 15.75, 15.88),
+                 (8.17, 15.72, 4.02), (2.35, 8.08, 0.00), (0.24, 6.13, 0.00)]
+
+
+def test_insertion_speed_matches_sumo_observations_and_the_reference(small):
+    _, params, _ = small
+    gaps = jnp.array([g + 2.5 for g, _, _ in SUMO_OBSERVED], jnp.float32)
+    tails = jnp.array([v for _, v, _ in SUMO_OBSERVED], jnp.float32)
+    got = np.asarray(insertion_speed(params, gaps, tails, jnp.ones_like(gaps, bool), jnp.float32(32.0)))
+    # The observations are printed to 0.01 m and 0.01 m/s; one IDM step from 32 m/s amplifies that rounding.
+    np.testing.assert_allclose(got, [v for _, _, v in SUMO_OBSERVED], atol=0.05)
+    # A grid against the plain-Python reference.
+    grid_g, grid_v = np.meshgrid(np.linspace(2.5, 150.0, 40), np.linspace(0.0, 32.0, 9))
+    got = np.asarray(insertion_speed(params, jnp.asarray(grid_g.ravel(), jnp.float32),
+                                     jnp.asarray(grid_v.ravel(), jnp.float32),
+                                     jnp.ones(grid_g.size, bool), jnp.float32(32.0)))
+    expected = [reference_insertion_speed(g, v) for g, v in zip(grid_g.ravel(), grid_v.ravel())]
+    np.testing.assert_allclose(got, expected, atol=2e-3)
+
+
+def test_arrivals_are_poisson_and_wait_in_a_backlog(small, quiet_params):
+    sim, params, step = small
+    # 1800 veh/h on the ramp only, the mainline closed: 0.05 arrivals per step on average.
+    p = quiet_params.replace(traffic=quiet_params.traffic.replace(ramp_flow=jnp.float32(1800.0)))
+    state = sim.reset(jax.random.PRNGKey(0), p)
+    arrivals, inserted = 0, 0
+    for i in range(2000):
+        state, events = step(jax.random.PRNGKey(i), state, p)
+        arrivals += int(events.arrivals[0])
+        inserted += int(np.sum(np.asarray(events.inserted)))
+        assert int(events.arrivals[1]) == 0 and int(events.arrivals[2]) == 0
+    assert arrivals == pytest.approx(100, abs=35)  # Poisson mean 100, sd 10
+    assert inserted + int(state.backlog[0]) == arrivals
+    lanes = np.asarray(state.vehicles.lane)[np.asarray(state.vehicles.active)]
+    assert (lanes <= 1).all()  # ramp vehicles only (some merged)

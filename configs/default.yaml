@@ -49,6 +49,11 @@ v2x:
   rsu_period_steps: 1
   latency_steps: 0
   packet_loss: 0.0
+env:
+  method: zmerge            # zmerge | baseline1 | baseline2 | baseline3 | hv
+  episode_steps: 3000
+  time_scale: 10.0
+  min_speed_for_time: 1.0
 reward:
   w_efficiency: 1.0
   w_safety: 1.0
@@ -58,6 +63,9 @@ reward:
   w_lane_change: 0.1
   ttc_threshold: 1.2
   lateral_threshold: 12.0
+  comfort_accel: 2.6
+  speed_min: 0.0
+  lateral_min: 0.5
 agent:
   hidden: [256, 512, 512, 128]
   accel_min: -4.5

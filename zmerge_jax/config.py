@@ -140,8 +140,28 @@ class RewardConfig:
     w_queue: float = _f(0.5, 0.0, 100.0)
     w_deadlock: float = _f(0.5, 0.0, 100.0)
     w_lane_change: float = _f(0.1, 0.0, 100.0)
-    ttc_threshold: float = _f(1.2, 0.0, 100.0, lo_open=True, doc="s")
-    lateral_threshold: float = _f(12.0, 0.0, 1000.0, lo_open=True, doc="m")
+    ttc_threshold: float = _f(1.2, 0.0, 100.0, lo_open=True, doc="TTC below this is penalised, s")
+    lateral_threshold: float = _f(12.0, 0.0, 1000.0, lo_open=True, doc="gap to the target-lane leader/follower below this is penalised, m")
+    comfort_accel: float = _f(2.6, 0.0, 30.0, lo_open=True, doc="|a| above this is penalised, m/s^2")
+    speed_min: float = _f(0.0, 0.0, 100.0, doc="lower speed bound of the efficiency terms (upper: road.speed_limit), m/s")
+    lateral_min: float = _f(0.5, 0.0, 100.0, lo_open=True, doc="floor of the lateral distance in -threshold/D, m")
+
+
+METHODS = ("zmerge", "baseline1", "baseline2", "baseline3", "hv")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The multi-agent environment: which method's action/observation masks, episode length, scales."""
+
+    method: str = field(default="zmerge", metadata=dict(doc="zmerge | baseline1 | baseline2 | baseline3 | hv"))
+    episode_steps: int = _f(3000, 1, 10_000_000, doc="steps before truncation and auto-reset")
+    time_scale: float = _f(10.0, 0.0, 1000.0, lo_open=True, doc="time to the MP is divided by this (then clipped to [-1, 1]), s")
+    min_speed_for_time: float = _f(1.0, 0.0, 100.0, lo_open=True, doc="speed floor of time to the MP, m/s")
+
+    def check(self, key: str) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"{key}.method = {self.method!r} is not a method; allowed: {', '.join(METHODS)}")
 
 
 @dataclass(frozen=True)
@@ -191,6 +211,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     v2x: V2XConfig = field(default_factory=V2XConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     train: TrainConfig = field(default_factory=TrainConfig)

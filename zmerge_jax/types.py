@@ -74,12 +74,36 @@ class MetricsParams:
 
 
 @struct.dataclass
+class RewardParams:
+    w_efficiency: jax.Array
+    w_safety: jax.Array
+    w_comfort: jax.Array
+    w_queue: jax.Array
+    w_deadlock: jax.Array
+    w_lane_change: jax.Array
+    ttc_threshold: jax.Array      # s
+    lateral_threshold: jax.Array  # m
+    comfort_accel: jax.Array      # m/s^2
+    speed_min: jax.Array          # m/s
+    lateral_min: jax.Array        # m
+
+
+@struct.dataclass
+class V2XParams:
+    v2v_range: jax.Array    # m
+    v2x_range: jax.Array    # m
+    packet_loss: jax.Array  # probability
+
+
+@struct.dataclass
 class SimParams:
     road: RoadParams
     traffic: TrafficParams
     driver: DriverParams
     sim: SimStepParams
     metrics: MetricsParams
+    reward: RewardParams
+    v2x: V2XParams
 
 
 def make_params(cfg: Config) -> SimParams:
@@ -90,6 +114,8 @@ def make_params(cfg: Config) -> SimParams:
         driver=DriverParams(**_leafs_from(cfg.driver, DriverParams)),
         sim=SimStepParams(**_leafs_from(cfg.sim, SimStepParams)),
         metrics=MetricsParams(**_leafs_from(cfg.metrics, MetricsParams)),
+        reward=RewardParams(**_leafs_from(cfg.reward, RewardParams)),
+        v2x=V2XParams(**_leafs_from(cfg.v2x, V2XParams)),
     )
 
 

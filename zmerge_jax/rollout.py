@@ -67,27 +67,55 @@ def env_sharding(num_envs: int):
     return NamedSharding(Mesh(np.array(devices), ("env",)), PartitionSpec("env"))
 
 
+def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_steps: int, record: bool = False):
+    """``num_steps`` steps of one multi-agent environment driven by ``policy``.
+
+    ``carry`` is ``(obs, EnvState)``. Returns (carry, (metrics, Trajectory|None)); the metrics are the
+    simulator's ``step_metrics`` plus the agents' reward sums, agent-steps and invalid-action counts.
+    """
+    def body(c, k):
+        obs, state = c
+        k_policy, k_step = jax.random.split(k)
+        action = policy(k_policy, obs, state, params)
+        obs2, state2, reward, done, info = env.step(k_step, state, action, params)
+        m = step_metrics(params, state.sim, info["sim_state"], info["events"], env.sim.num_lanes)
+        m.update(reward_sum=jnp.sum(reward), agent_steps=jnp.sum(info["agents"]),
+                 agent_dones=jnp.sum(done), invalid_actions=sum(info["invalid_actions"].values()),
+                 **{f"reward_{name}": jnp.sum(v) for name, v in info["reward_terms"].items()})
+        v = state2.sim.vehicles
+        traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
+        return (obs2, state2), (m, traj)
+
+    return jax.lax.scan(body, carry, jax.random.split(key, num_steps))
+
+
 class ChunkedRollout:
     """E environments advanced ``chunk_steps`` at a time by one compiled function.
 
-    With several devices the environment batch is sharded over them (``env_sharding``).
+    Without ``env`` it runs the bare simulator (AVs drive as HVs); with ``env`` and ``policy`` the
+    multi-agent environment. With several devices the environment batch is sharded over them.
     """
 
-    def __init__(self, sim: Simulator, params: SimParams, num_envs: int, chunk_steps: int, record_env0: bool = False):
+    def __init__(self, sim: Simulator, params: SimParams, num_envs: int, chunk_steps: int, record_env0: bool = False,
+                 env=None, policy=None):
         self.sim, self.params, self.num_envs, self.chunk_steps = sim, params, num_envs, chunk_steps
         self.record_env0 = record_env0
+        self.env, self.policy = env, policy
         self.sharding = env_sharding(num_envs)
 
         def chunk(states, env_keys):
             def one(s, k):
-                return scan_steps(sim, params, s, k, chunk_steps, record=record_env0)
+                if env is None:
+                    return scan_steps(sim, params, s, k, chunk_steps, record=record_env0)
+                return scan_env_steps(env, policy, params, s, k, chunk_steps, record=record_env0)
             final, (m, traj) = jax.vmap(one)(states, env_keys)
             sums = {k: jnp.sum(v, axis=0) for k, v in m.items()}
             traj0 = jax.tree.map(lambda a: a[0], traj) if record_env0 else None
             return final, sums, traj0
 
         self._chunk = jax.jit(chunk)
-        self._reset = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)))
+        reset = sim.reset if env is None else env.reset
+        self._reset = jax.jit(jax.vmap(reset, in_axes=(0, None)))
 
     def _env_keys(self, key):
         keys = jax.random.split(key, self.num_envs)

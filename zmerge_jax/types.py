@@ -96,6 +96,12 @@ class V2XParams:
 
 
 @struct.dataclass
+class EnvParams:
+    time_scale: jax.Array          # s, time to the MP is divided by this in observations
+    min_speed_for_time: jax.Array  # m/s, speed floor of time to the MP
+
+
+@struct.dataclass
 class SimParams:
     road: RoadParams
     traffic: TrafficParams
@@ -104,6 +110,7 @@ class SimParams:
     metrics: MetricsParams
     reward: RewardParams
     v2x: V2XParams
+    env: EnvParams
 
 
 def make_params(cfg: Config) -> SimParams:
@@ -116,6 +123,7 @@ def make_params(cfg: Config) -> SimParams:
         metrics=MetricsParams(**_leafs_from(cfg.metrics, MetricsParams)),
         reward=RewardParams(**_leafs_from(cfg.reward, RewardParams)),
         v2x=V2XParams(**_leafs_from(cfg.v2x, V2XParams)),
+        env=EnvParams(**_leafs_from(cfg.env, EnvParams)),
     )
 
 

@@ -1,0 +1,1 @@
+"""Policies: reference policies here; learned policies come with the trainer."""

@@ -1,0 +1,144 @@
+"""The multi-agent environment (MA-POMDP of the paper): functional API in the style of gymnax/JaxMARL.
+
+    env = MergeEnv.from_config(cfg)
+    obs, state = env.reset(key, params)
+    obs, state, reward, done, info = env.step(key, state, action, params)
+
+Agents are the vehicle slots: ``state.agents`` (N,) marks the active AVs the method controls (for
+baseline-3 only those in the merging zone). ``obs`` is (N, 42) (``v2x.observe``), ``action`` a
+``HybridAction`` of (N,) arrays, ``reward`` (N,) (zero for non-agents), ``done`` (N,) True for an agent
+whose vehicle exited or collided in this step: its slot is free afterwards and is never reused in the
+same step, so a reused slot never links two vehicles (``info["vehicle_id"]`` also tells them apart).
+After ``env.episode_steps`` steps the episode is truncated: ``info["truncated"]`` is True, the returned
+``obs``/``state`` are those of a fresh episode and ``info["final_obs"]`` keeps the last observation of
+the old one for bootstrapping. Everything jits and vmaps over environments and over ``params``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from zmerge_jax.actions import AgentLimits, HybridAction, decode, profile
+from zmerge_jax.config import Config
+from zmerge_jax.dynamics.neighbours import own_lane_neighbours
+from zmerge_jax.methods import MethodSpec, method_spec
+from zmerge_jax.metrics import queue_lengths
+from zmerge_jax.rewards import RewardInputs, compute_reward
+from zmerge_jax.simulator import Simulator
+from zmerge_jax.types import SimParams, SimState, VehicleState, make_params
+from zmerge_jax.v2x import V2XChannel, observe, rsu_numbers
+
+
+@struct.dataclass
+class EnvState:
+    sim: SimState
+    channel: V2XChannel
+    agents: jax.Array        # (N,) bool, slots the method controls in the current observation
+    episode_step: jax.Array  # () int32
+
+
+@dataclass(frozen=True)
+class MergeEnv:
+    sim: Simulator
+    spec: MethodSpec
+    limits: AgentLimits
+    episode_steps: int
+    rsu_period_steps: int
+    latency_steps: int
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> tuple["MergeEnv", SimParams]:
+        sim, params = Simulator.from_config(cfg)
+        a = cfg.agent
+        env = cls(sim=sim, spec=method_spec(cfg.env.method),
+                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max),
+                  episode_steps=cfg.env.episode_steps, rsu_period_steps=cfg.v2x.rsu_period_steps,
+                  latency_steps=cfg.v2x.latency_steps)
+        return env, make_params(cfg)
+
+    @property
+    def num_agents(self) -> int:
+        return self.sim.num_slots
+
+    def agent_mask(self, params: SimParams, veh: VehicleState):
+        """(N,) active AVs that the method controls here."""
+        road = params.road
+        in_region = ~jnp.bool_(self.spec.merging_zone_only) | (
+            (veh.x >= road.merge_start) & (veh.x <= road.accel_lane_end))
+        return veh.active & veh.is_av & jnp.bool_(self.spec.has_agents) & in_region
+
+    def action_mask(self, state: EnvState):
+        """(N, 5) bool: the discrete actions each agent may choose (method mask; False for non-agents)."""
+        return state.agents[:, None] & self.spec.action_mask[None, :]
+
+    def observe(self, params: SimParams, sim_state: SimState, channel: V2XChannel):
+        return observe(params, self.sim.layout, sim_state.vehicles, sim_state.sorted_keys, channel.received,
+                       self.spec.rsu_visible)
+
+    # ----------------------------------------------------------------------------------------------
+    def reset(self, key: jax.Array, params: SimParams):
+        sim_state = self.sim.reset(key, params)
+        rsu = rsu_numbers(params, sim_state.vehicles, self.sim.num_lanes)
+        channel = V2XChannel.init(rsu, self.sim.num_slots, self.latency_steps)
+        state = EnvState(sim=sim_state, channel=channel, agents=self.agent_mask(params, sim_state.vehicles),
+                         episode_step=jnp.zeros((), jnp.int32))
+        return self.observe(params, sim_state, channel), state
+
+    def step(self, key: jax.Array, state: EnvState, action: HybridAction, params: SimParams):
+        key_sim, key_channel, key_reset = jax.random.split(key, 3)
+        sim_state, agents = state.sim, state.agents
+        layout = self.sim.layout
+        veh = sim_state.vehicles
+
+        kind, invalid = profile(params, layout, veh, sim_state.sorted_keys, action, agents, self.spec)
+        control, min_gap = decode(params, veh, kind, action, agents, self.spec, self.limits)
+        sim_state = sim_state.replace(vehicles=veh.replace(min_gap=min_gap))
+        new_sim, events = self.sim.step(key_sim, sim_state, params, control)
+
+        reward, terms = self._reward(params, new_sim, events)
+        reward = jnp.where(agents, reward, 0.0)
+        terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
+        done = agents & (events.exited | events.collided)
+
+        new_veh = new_sim.vehicles
+        rsu = rsu_numbers(params, new_veh, self.sim.num_lanes)
+        channel = state.channel.update(key_channel, params, rsu, new_sim.step, self.rsu_period_steps,
+                                       events.inserted)
+        obs = self.observe(params, new_sim, channel)
+        episode_step = state.episode_step + 1
+        next_state = EnvState(sim=new_sim, channel=channel, agents=self.agent_mask(params, new_veh),
+                              episode_step=episode_step)
+
+        truncated = episode_step >= self.episode_steps
+        obs_reset, state_reset = self.reset(key_reset, params)
+        next_state = jax.tree.map(lambda r, s: jax.lax.select(truncated, r, s), state_reset, next_state)
+        obs_out = jax.lax.select(truncated, obs_reset, obs)
+        info = dict(
+            final_obs=obs, truncated=truncated, reward_terms=terms, invalid_actions=invalid,
+            checked_kind=jnp.where(agents, kind, -1), agents=agents, vehicle_id=veh.vehicle_id, events=events,
+            sim_state=new_sim,  # the simulator right after the step, before any auto-reset
+        )
+        return obs_out, next_state, reward, done, info
+
+    def _reward(self, params: SimParams, sim_state: SimState, events):
+        veh = sim_state.vehicles
+        d = params.driver
+        lead, foll = own_lane_neighbours(self.sim.layout, sim_state.sorted_keys)
+        li, fi = jnp.maximum(lead.slot, 0), jnp.maximum(foll.slot, 0)
+        leader_gap = veh.x[li] - d.length - veh.x
+        follower_gap = veh.x - d.length - veh.x[fi]
+        changed = events.lane_change != 0
+        lateral = jnp.minimum(jnp.where(lead.exists, leader_gap, jnp.inf), jnp.where(foll.exists, follower_gap, jnp.inf))
+        n_active = jnp.sum(veh.active)
+        mean_speed = jnp.where(n_active > 0, jnp.sum(jnp.where(veh.active, veh.v, 0.0)) / jnp.maximum(n_active, 1),
+                               params.road.speed_limit)
+        q_acc, q_pre, _ = queue_lengths(params, veh, self.sim.num_lanes)
+        inputs = RewardInputs(
+            v=veh.v, accel=veh.accel, x=veh.x, lane=veh.lane, collided=events.collided, changed_lane=changed,
+            leader_gap=leader_gap, leader_speed=veh.v[li], has_leader=lead.exists,
+            lateral_gap=jnp.where(changed, lateral, jnp.inf), mean_speed=mean_speed,
+            queue_premerge=q_pre.astype(jnp.float32), queue_accel=q_acc.astype(jnp.float32))
+        return compute_reward(params.reward, params.road, inputs)

@@ -41,6 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plot", type=Path, default=None, metavar="DIR",
                      help="write space_time.png and speed.png into DIR")
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sim.add_argument("--policy", choices=("keep", "random", "rule"), default=None,
+                     help="drive the AVs with a reference policy in the multi-agent environment "
+                          "(default: no policy, AVs drive as HVs in the bare simulator)")
+    sim.add_argument("--method", choices=("zmerge", "baseline1", "baseline2", "baseline3", "hv"), default=None,
+                     help="method whose action and observation masks apply (default: the config's env.method)")
     return parser
 
 
@@ -53,12 +58,21 @@ def cmd_simulate(args) -> int:
     from zmerge_jax.rollout import ChunkedRollout
     from zmerge_jax.simulator import Simulator
 
-    cfg = load_config(args.config, args.overrides)
+    overrides = list(args.overrides) + ([f"env.method={args.method}"] if args.method else [])
+    cfg = load_config(args.config, overrides)
     seed = cfg.seed if args.seed is None else args.seed
-    sim, params = Simulator.from_config(cfg)
     chunk = min(args.chunk, args.steps)
     num_chunks = math.ceil(args.steps / chunk)
-    runner = ChunkedRollout(sim, params, args.envs, chunk, record_env0=args.plot is not None)
+    if args.policy is None:
+        sim, params = Simulator.from_config(cfg)
+        runner = ChunkedRollout(sim, params, args.envs, chunk, record_env0=args.plot is not None)
+    else:
+        from zmerge_jax.agents.reference import POLICIES
+        from zmerge_jax.env import MergeEnv
+        env, params = MergeEnv.from_config(cfg)
+        sim = env.sim
+        runner = ChunkedRollout(sim, params, args.envs, chunk, record_env0=args.plot is not None, env=env,
+                                policy=POLICIES[args.policy](env))
     key = jax.random.PRNGKey(seed)
     key, key_reset = jax.random.split(key)
     states = runner.reset(key_reset)
@@ -77,12 +91,23 @@ def cmd_simulate(args) -> int:
     wall = time.perf_counter() - t0
     steps = num_chunks * chunk
     series = {k: np.concatenate([s[k] for s in sums]) for k in sums[0]}
-    counters = {f.name: np.asarray(getattr(states.counters, f.name)) for f in dataclasses.fields(states.counters)}
+    sim_states = states if args.policy is None else states[1].sim
+    counters = {f.name: np.asarray(getattr(sim_states.counters, f.name)) for f in dataclasses.fields(sim_states.counters)}
     summary = summarize(series, counters, args.envs, steps, cfg.sim.step_length)
     summary["wall_s"] = wall
     summary["vehicle_steps_per_s"] = summary["vehicle_steps"] / wall
     summary["config"] = str(args.config)
-    summary["overrides"] = list(args.overrides)
+    summary["overrides"] = overrides
+    summary["policy"] = args.policy
+    summary["method"] = cfg.env.method if args.policy else None
+    if args.policy is not None:
+        agent_steps = float(series["agent_steps"].sum())
+        summary["agent_steps"] = agent_steps
+        summary["reward_per_agent_step"] = float(series["reward_sum"].sum()) / max(agent_steps, 1.0)
+        summary["reward_terms_per_agent_step"] = {
+            k[len("reward_"):]: float(series[k].sum()) / max(agent_steps, 1.0)
+            for k in series if k.startswith("reward_") and k != "reward_sum"}
+        summary["invalid_action_share_pct"] = 100.0 * float(series["invalid_actions"].sum()) / max(agent_steps, 1.0)
     if args.plot is not None:
         from zmerge_jax.rollout import Trajectory
         from zmerge_jax.viz import space_time_diagram, speed_over_time
@@ -120,6 +145,13 @@ def format_summary(summary: dict) -> str:
     ]
     width = max(len(k) for k, _ in rows)
     lines = [f"{k:<{width}}  {v}" for k, v in rows]
+    if summary.get("policy"):
+        lines.insert(0, f"{'policy / method':<{width}}  {summary['policy']} / {summary['method']}")
+        lines.append(f"{'reward per agent-step':<{width}}  {summary['reward_per_agent_step']:.4f} "
+                     f"({summary['agent_steps']:.0f} agent-steps)")
+        terms = ", ".join(f"{k} {v:.3f}" for k, v in summary["reward_terms_per_agent_step"].items())
+        lines.append(f"{'  raw terms per agent-step':<{width}}  {terms}")
+        lines.append(f"{'invalid actions (profiler)':<{width}}  {summary['invalid_action_share_pct']:.2f} % of agent-steps")
     if "plots" in summary:
         lines.append(f"{'plots':<{width}}  {', '.join(summary['plots'])}")
     return "\n".join(lines)

@@ -1,6 +1,6 @@
 """The AV observation (42 numbers, the paper's state), one pure function for both simulators.
 
-Layout of ``observe(...)[i]`` (docs/observation.md has the same table):
+Layout of ``observe(...)[i]`` (docs/environment.md has the same table):
 
 | index | meaning | normalisation |
 |---|---|---|

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import DEFAULT_CONFIG
+from tests.conftest import DEFAULT_CONFIG
 from zmerge_jax.actions import HybridAction, decode, profile
 from zmerge_jax.agents.reference import keep_policy, random_policy
 from zmerge_jax.config import load_config
@@ -133,7 +133,8 @@ def test_profiler_replaces_invalid_action_by_keep(zm, case):
     assert int(info["checked_kind"][0]) == KEEP
     assert int(info["events"].lane_change[0]) == 0
     assert int(new.sim.vehicles.lane[0]) == lane[0]            # kept its lane
-    assert float(new.sim.vehicles.x[0]) == pytest.approx(x[0] + DT * idm_free(v[0]), abs=0.05)
+    assert float(new.sim.vehicles.x[0]) == pytest.approx(x[0] + DT * float(new.sim.vehicles.v[0]), abs=1e-4)
+    assert bool(new.sim.vehicles.active[0])
     assert not bool(done[0])
     # Non-agents read -1.
     assert (np.asarray(info["checked_kind"])[1:] == -1).all()
@@ -169,6 +170,34 @@ def test_valid_left_beside_a_car_just_ahead_is_carried_out(zm):
     assert not bool(done[0])
 
 
+def test_left_beside_a_touching_follower_is_valid_and_gets_the_lateral_penalty(zm):
+    # The lane-2 car's front is exactly at the AV's back (145): touching, not overlapping, so the change is
+    # valid; after it the follower gap is 0 m, floored at lateral_min 0.5: safety = -12 / 0.5 = -24.
+    state = zm.build([150.0, 145.0], [20.0, 20.0], [1, 2], [True, False])
+    _, new, reward, done, info = zm.run(state, act({0: (LEFT,)}))
+    assert counts(info) == no_invalid()
+    assert int(new.sim.vehicles.lane[0]) == 2 and not bool(done[0])
+    assert float(info["reward_terms"]["safety"][0]) == pytest.approx(-24.0)
+    assert float(info["reward_terms"]["lane_change"][0]) == -1.0
+    assert np.isfinite(float(reward[0]))
+
+
+def test_right_from_mainline_where_no_acceleration_lane_is_beside_is_no_lane(zm):
+    """actions.py docstring: "no lane on that side at the vehicle's position (including the ramp before the
+    merging point)" is no_lane; onto_accel_lane is "a mainline vehicle would move onto the acceleration lane"
+    (lane 0 over [merge_start, accel_lane_end] = [200, 300], road.py). A lane-1 AV choosing right at
+    x = 50 (no lane 0 at all), 150 and 199 (the ramp, not joined before the merging point) or 310 (past the
+    dead end) has no lane on its right, so the reason should be no_lane. Only at 200 and 250 is it
+    onto_accel_lane. In both cases the action becomes KEEP."""
+    reasons = {}
+    for x in (50.0, 150.0, 199.0, 200.0, 250.0, 310.0):
+        _, new, _, _, info = zm.run(zm.build([x], [20.0], [1], [True]), act({0: (RIGHT,)}))
+        assert int(info["checked_kind"][0]) == KEEP and int(new.sim.vehicles.lane[0]) == 1
+        reasons[x] = [k for k, n in counts(info).items() if n == 1]
+    assert reasons == {50.0: ["no_lane"], 150.0: ["no_lane"], 199.0: ["no_lane"], 200.0: ["onto_accel_lane"],
+                       250.0: ["onto_accel_lane"], 310.0: ["no_lane"]}
+
+
 def test_right_change_from_lane_2_to_lane_1_is_valid(zm):
     state = zm.build([150.0], [20.0], [2], [True])
     _, new, _, _, info = zm.run(state, act({0: (RIGHT,)}))
@@ -187,7 +216,7 @@ def test_left_from_accel_lane_merges(zm):
 
 def test_not_allowed_under_baseline1(envs):
     b1 = envs("baseline1")
-    state = b1.build([50.0, 150.0], [20.0, 20.0], [1, 2], [True, True])
+    state = b1.build([50.0, 30.0], [20.0, 20.0], [1, 2], [True, True])   # lane-2 AV behind: no left leader
     _, new, _, _, info = b1.run(state, act({0: (ACCELERATE, 2.0), 1: (GAP, 0.0, 15.0)}))
     assert counts(info) == dict(not_allowed=2, no_lane=0, onto_accel_lane=0, occupied=0)
     np.testing.assert_array_equal(np.asarray(info["checked_kind"])[:2], [KEEP, KEEP])
@@ -316,9 +345,33 @@ def test_unsafe_agent_lane_change_collides_after_movement(zm):
     assert not bool(new.sim.vehicles.active[:2].any())
 
 
+def test_two_avs_changing_into_one_spot_collide(zm):
+    # Both see an empty lane 1 at x = 250 (valid), both change after movement without checks: they overlap.
+    state = zm.build([250.0, 250.0], [20.0, 20.0], [0, 2], [True, True])
+    _, new, reward, done, info = zm.run(state, act({0: (LEFT,), 1: (RIGHT,)}))
+    assert counts(info) == no_invalid()
+    np.testing.assert_array_equal(np.asarray(info["checked_kind"])[:2], [LEFT, RIGHT])
+    np.testing.assert_array_equal(np.asarray(info["events"].lane_change)[:2], [1, -1])
+    np.testing.assert_array_equal(np.asarray(done)[:2], [True, True])
+    np.testing.assert_array_equal(np.asarray(info["reward_terms"]["safety"])[:2], [-1.0, -1.0])
+    np.testing.assert_array_equal(np.asarray(info["reward_terms"]["lane_change"])[:2], [-1.0, -1.0])
+    assert np.isfinite(np.asarray(reward)).all()
+    assert not bool(new.sim.vehicles.active[:2].any()) and not bool(new.agents.any())
+
+
+def test_accelerating_past_the_dead_end_is_a_collision(zm):
+    state = zm.build([299.0], [30.0], [0], [True])
+    _, new, _, done, info = zm.run(state, act({0: (ACCELERATE, 0.0)}))
+    assert float(info["sim_state"].vehicles.x[0]) == pytest.approx(302.0)
+    assert bool(done[0]) and bool(info["events"].collided[0]) and not bool(info["events"].exited[0])
+    assert float(info["reward_terms"]["safety"][0]) == -1.0
+    assert not bool(new.sim.vehicles.active[0])
+
+
 def test_freed_slot_is_not_reused_in_the_same_step_and_gets_a_new_id_later(zm):
-    heavy = zm.quiet.replace(traffic=zm.quiet.traffic.replace(mainline_flow=jnp.float32(1e5),
-                                                              ramp_flow=jnp.float32(1e5)))
+    # ~28 arrivals per lane and step: every lane inserts whenever its entry is clear.
+    heavy = zm.quiet.replace(traffic=zm.quiet.traffic.replace(mainline_flow=jnp.float32(1e6),
+                                                              ramp_flow=jnp.float32(1e6)))
     state = zm.build([318.0], [30.0], [1], [True], params=heavy)
     old_id = int(state.sim.vehicles.vehicle_id[0])
     _, state, _, done, info = zm.run(state, act(), params=heavy)
@@ -454,7 +507,8 @@ def test_baseline3_agents_only_in_merging_zone_without_rsu(envs, zm):
     active = np.asarray(new.sim.vehicles.active)
     assert (np.abs(obs[active, 8:]).sum(axis=1) > 0).all()
     # The same state under zmerge shows them (an empty merging zone reads speed 1).
-    obs_z, _, _, _, _ = zm.run(zm.build(x, [20.0] * 7, lane, is_av), act())
+    # (AV 2's accelerate was not allowed under baseline3: it kept, so it keeps here too.)
+    obs_z, _, _, _, _ = zm.run(zm.build(x, [20.0] * 7, lane, is_av), act({3: (LEFT,)}))
     obs_z = np.asarray(obs_z)
     assert (np.abs(obs_z[active][:, RSU_SLICE]).sum(axis=1) > 0).all()
     np.testing.assert_allclose(obs[:, 8:], obs_z[:, 8:], atol=1e-6)
@@ -472,7 +526,8 @@ def test_hv_method_has_no_agents(envs):
     assert not bool(np.asarray(done).any())                   # AV 2 exits, but it is no agent
     assert bool(info["events"].exited[2])
     assert int(new.sim.vehicles.lane[0]) == 1                 # merged by the HV model
-    assert float(new.sim.vehicles.v[1]) == pytest.approx(idm_free(20.0), abs=1e-5)
+    # IDM (AV 2, 263 m ahead, takes off 2e-5 m/s from the free-road speed).
+    assert float(new.sim.vehicles.v[1]) == pytest.approx(idm_free(20.0), abs=1e-4)
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.min_gap)[:3], 2.5)
     for k in ("safety", "efficiency", "lane_change"):
         np.testing.assert_array_equal(np.asarray(info["reward_terms"][k]), 0.0)

@@ -54,13 +54,13 @@ def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     target = veh.lane + side
     wants_lc = (kind == LEFT) | (kind == RIGHT)
     exists = lanes_adjacent(road, veh.lane, target, veh.x, layout.num_lanes) & (target >= 0) & (target < layout.num_lanes)
-    onto_accel = (kind == RIGHT) & (veh.lane >= 1) & (target == 0)
+    onto_accel = (kind == RIGHT) & (veh.lane >= 1) & (target == 0) & exists
     lead, foll = find_neighbours(layout, sorted_keys, veh.x, slots, target, agents & wants_lc & exists)
     lead_back = veh.x[jnp.maximum(lead.slot, 0)] - d.length
     foll_front = veh.x[jnp.maximum(foll.slot, 0)]
     occupied = (lead.exists & (lead_back < veh.x)) | (foll.exists & (foll_front > veh.x - d.length))
     bad_allowed = agents & ~allowed
-    bad_lane = agents & allowed & wants_lc & ~exists & ~onto_accel
+    bad_lane = agents & allowed & wants_lc & ~exists
     bad_accel_lane = agents & allowed & onto_accel
     bad_occupied = agents & allowed & wants_lc & exists & ~onto_accel & occupied
     invalid = bad_allowed | bad_lane | bad_accel_lane | bad_occupied

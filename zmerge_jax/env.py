@@ -7,7 +7,7 @@
 Agents are the vehicle slots: ``state.agents`` (N,) marks the active AVs the method controls (for
 baseline-3 only those in the merging zone). ``obs`` is (N, 42) (``v2x.observe``), ``action`` a
 ``HybridAction`` of (N,) arrays, ``reward`` (N,) (zero for non-agents), ``done`` (N,) True for an agent
-whose vehicle exited or collided in this step: its slot is free afterwards and is never reused in the
+whose vehicle exited or collided in this step (or, for baseline-3, left the merging zone): its slot is free afterwards and is never reused in the
 same step, so a reused slot never links two vehicles (``info["vehicle_id"]`` also tells them apart).
 After ``env.episode_steps`` steps the episode is truncated: ``info["truncated"]`` is True, the returned
 ``obs``/``state`` are those of a fresh episode and ``info["final_obs"]`` keeps the last observation of
@@ -101,7 +101,9 @@ class MergeEnv:
         reward, terms = self._reward(params, new_sim, events)
         reward = jnp.where(agents, reward, 0.0)
         terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
-        done = agents & (events.exited | events.collided)
+        # An agent's episode ends when its vehicle exits or collides, or (baseline-3) leaves the zone where it acts.
+        left_region = agents & new_sim.vehicles.active & ~self.agent_mask(params, new_sim.vehicles)
+        done = agents & (events.exited | events.collided | left_region)
 
         new_veh = new_sim.vehicles
         rsu = rsu_numbers(params, new_veh, self.sim.num_lanes)

@@ -30,3 +30,15 @@ def test_simulate_table_and_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         main(["simulate", "--envs", "0"])
     assert "--envs must be a positive integer" in capsys.readouterr().err
+
+
+def test_simulate_with_a_reference_policy(capsys):
+    rc = main(["simulate", "--config", str(DEFAULT_CONFIG), "--envs", "2", "--steps", "40", "--chunk", "20",
+               "--set", "traffic.max_vehicles=32", "--policy", "random", "--method", "baseline1", "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["policy"] == "random" and summary["method"] == "baseline1"
+    assert summary["agent_steps"] > 0
+    assert set(summary["reward_terms_per_agent_step"]) == {"efficiency", "safety", "comfort", "queue", "deadlock",
+                                                           "lane_change"}
+    assert summary["invalid_action_share_pct"] >= 0.0

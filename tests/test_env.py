@@ -45,9 +45,8 @@ class Bundle:
     def build(self, x, v, lane, is_av, params=None, **kw):
         """EnvState with the given vehicles in slots 0..K-1 (agents from the method's mask)."""
         params = self.quiet if params is None else params
-        _, state = self.reset(KEY, params)
         sim_state = self.env.sim.state_from_arrays(params, x, v, lane, is_av=is_av, **kw)
-        return state.replace(sim=sim_state, agents=self.env.agent_mask(params, sim_state.vehicles))
+        return self.env.state_from_sim(params, sim_state)[1]
 
     def run(self, state, action, params=None, key=1):
         params = self.quiet if params is None else params

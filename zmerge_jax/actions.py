@@ -44,8 +44,11 @@ class AgentLimits(NamedTuple):
 
 
 def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys, action: HybridAction,
-            agents, spec: MethodSpec):
-    """Return (checked kind (N,), reason counts dict of int32 scalars); invalid actions become KEEP."""
+            agents, spec: MethodSpec, neighbours=None):
+    """Return (checked kind (N,), reason counts dict of int32 scalars); invalid actions become KEEP.
+
+    ``neighbours`` may pass ``v2x.neighbour_slots`` of this state (the observation's) to skip a search.
+    """
     road, d = params.road, params.driver
     slots = jnp.arange(veh.x.shape[-1], dtype=jnp.int32)
     kind = jnp.clip(action.kind.astype(jnp.int32), 0, 4)
@@ -55,7 +58,15 @@ def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     wants_lc = (kind == LEFT) | (kind == RIGHT)
     exists = lanes_adjacent(road, veh.lane, target, veh.x, layout.num_lanes) & (target >= 0) & (target < layout.num_lanes)
     onto_accel = (kind == RIGHT) & (veh.lane >= 1) & (target == 0) & exists
-    lead, foll = find_neighbours(layout, sorted_keys, veh.x, slots, target, agents & wants_lc & exists)
+    if neighbours is None:
+        lead, foll = find_neighbours(layout, sorted_keys, veh.x, slots, target, agents & wants_lc & exists)
+    else:
+        _, _, l_lead, l_foll, r_lead, r_foll = neighbours
+        left = kind == LEFT
+        lead = jax.tree.map(lambda a, b: jnp.where(left, a, b), l_lead, r_lead)
+        foll = jax.tree.map(lambda a, b: jnp.where(left, a, b), l_foll, r_foll)
+        check = agents & wants_lc & exists
+        lead, foll = lead._replace(exists=lead.exists & check), foll._replace(exists=foll.exists & check)
     lead_back = veh.x[jnp.maximum(lead.slot, 0)] - d.length
     foll_front = veh.x[jnp.maximum(foll.slot, 0)]
     occupied = (lead.exists & (lead_back < veh.x)) | (foll.exists & (foll_front > veh.x - d.length))

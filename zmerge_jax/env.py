@@ -23,13 +23,13 @@ from flax import struct
 
 from zmerge_jax.actions import AgentLimits, HybridAction, decode, profile
 from zmerge_jax.config import Config
-from zmerge_jax.dynamics.neighbours import own_lane_neighbours
 from zmerge_jax.methods import MethodSpec, method_spec
 from zmerge_jax.metrics import queue_lengths
 from zmerge_jax.rewards import RewardInputs, compute_reward
 from zmerge_jax.simulator import Simulator
 from zmerge_jax.types import SimParams, SimState, VehicleState, make_params
-from zmerge_jax.v2x import V2XChannel, observe, rsu_numbers
+from zmerge_jax.dynamics.neighbours import Neighbour
+from zmerge_jax.v2x import OBS_DIM, V2XChannel, neighbour_slots, observe, rsu_numbers
 
 
 @struct.dataclass
@@ -38,6 +38,7 @@ class EnvState:
     channel: V2XChannel
     agents: jax.Array        # (N,) bool, slots the method controls in the current observation
     episode_step: jax.Array  # () int32
+    neighbours: tuple        # 6 x Neighbour of (N,): the observation's V2V neighbours (v2x.NEIGHBOUR_ORDER)
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,7 @@ class MergeEnv:
     episode_steps: int
     rsu_period_steps: int
     latency_steps: int
+    lossy_v2x: bool = True  # static: draw packet losses (False when the configured loss is 0)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["MergeEnv", SimParams]:
@@ -56,7 +58,7 @@ class MergeEnv:
         env = cls(sim=sim, spec=method_spec(cfg.env.method),
                   limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max),
                   episode_steps=cfg.env.episode_steps, rsu_period_steps=cfg.v2x.rsu_period_steps,
-                  latency_steps=cfg.v2x.latency_steps)
+                  latency_steps=cfg.v2x.latency_steps, lossy_v2x=cfg.v2x.packet_loss > 0)
         return env, make_params(cfg)
 
     @property
@@ -74,18 +76,35 @@ class MergeEnv:
         """(N, 5) bool: the discrete actions each agent may choose (method mask; False for non-agents)."""
         return state.agents[:, None] & self.spec.action_mask[None, :]
 
-    def observe(self, params: SimParams, sim_state: SimState, channel: V2XChannel):
+    def observe(self, params: SimParams, sim_state: SimState, channel: V2XChannel, neighbours=None):
         return observe(params, self.sim.layout, sim_state.vehicles, sim_state.sorted_keys, channel.received,
-                       self.spec.rsu_visible)
+                       self.spec.rsu_visible, neighbours)
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: SimParams):
+        """An empty road. Built without sorts or searches (it is evaluated in every step for the auto-reset)."""
         sim_state = self.sim.reset(key, params)
         rsu = rsu_numbers(params, sim_state.vehicles, self.sim.num_lanes)
         channel = V2XChannel.init(rsu, self.sim.num_slots, self.latency_steps)
-        state = EnvState(sim=sim_state, channel=channel, agents=self.agent_mask(params, sim_state.vehicles),
-                         episode_step=jnp.zeros((), jnp.int32))
-        return self.observe(params, sim_state, channel), state
+        none = Neighbour(jnp.full((self.sim.num_slots,), -1, jnp.int32), jnp.zeros((self.sim.num_slots,), bool))
+        state = EnvState(sim=sim_state, channel=channel, agents=jnp.zeros((self.sim.num_slots,), bool),
+                         episode_step=jnp.zeros((), jnp.int32), neighbours=(none,) * 6)
+        return jnp.zeros((self.sim.num_slots, OBS_DIM), jnp.float32), state
+
+    def state_from_sim(self, params: SimParams, sim_state: SimState, channel: V2XChannel | None = None,
+                       episode_step=0):
+        """(obs, EnvState) around a given simulator state (hand-built scenarios, SUMO snapshots).
+
+        Without ``channel`` every vehicle has just received the RSU numbers of ``sim_state``.
+        """
+        veh = sim_state.vehicles
+        if channel is None:
+            channel = V2XChannel.init(rsu_numbers(params, veh, self.sim.num_lanes), self.sim.num_slots,
+                                      self.latency_steps)
+        neighbours = neighbour_slots(self.sim.layout, veh, sim_state.sorted_keys)
+        state = EnvState(sim=sim_state, channel=channel, agents=self.agent_mask(params, veh),
+                         episode_step=jnp.asarray(episode_step, jnp.int32), neighbours=neighbours)
+        return self.observe(params, sim_state, channel, neighbours), state
 
     def step(self, key: jax.Array, state: EnvState, action: HybridAction, params: SimParams):
         key_sim, key_channel, key_reset = jax.random.split(key, 3)
@@ -93,12 +112,14 @@ class MergeEnv:
         layout = self.sim.layout
         veh = sim_state.vehicles
 
-        kind, invalid = profile(params, layout, veh, sim_state.sorted_keys, action, agents, self.spec)
+        kind, invalid = profile(params, layout, veh, sim_state.sorted_keys, action, agents, self.spec,
+                                state.neighbours)
         control, min_gap = decode(params, veh, kind, action, agents, self.spec, self.limits)
         sim_state = sim_state.replace(vehicles=veh.replace(min_gap=min_gap))
         new_sim, events = self.sim.step(key_sim, sim_state, params, control)
 
-        reward, terms = self._reward(params, new_sim, events)
+        neighbours = neighbour_slots(layout, new_sim.vehicles, new_sim.sorted_keys)
+        reward, terms = self._reward(params, new_sim, events, neighbours[0], neighbours[1])
         reward = jnp.where(agents, reward, 0.0)
         terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
         # An agent's episode ends when its vehicle exits or collides, or (baseline-3) leaves the zone where it acts.
@@ -108,11 +129,11 @@ class MergeEnv:
         new_veh = new_sim.vehicles
         rsu = rsu_numbers(params, new_veh, self.sim.num_lanes)
         channel = state.channel.update(key_channel, params, rsu, new_sim.step, self.rsu_period_steps,
-                                       events.inserted)
-        obs = self.observe(params, new_sim, channel)
+                                       events.inserted, self.lossy_v2x)
+        obs = self.observe(params, new_sim, channel, neighbours)
         episode_step = state.episode_step + 1
         next_state = EnvState(sim=new_sim, channel=channel, agents=self.agent_mask(params, new_veh),
-                              episode_step=episode_step)
+                              episode_step=episode_step, neighbours=neighbours)
 
         truncated = episode_step >= self.episode_steps
         obs_reset, state_reset = self.reset(key_reset, params)
@@ -125,10 +146,10 @@ class MergeEnv:
         )
         return obs_out, next_state, reward, done, info
 
-    def _reward(self, params: SimParams, sim_state: SimState, events):
+    def _reward(self, params: SimParams, sim_state: SimState, events, lead, foll):
+        """Rewards on the state after the step; ``lead``/``foll`` are its own-lane neighbours."""
         veh = sim_state.vehicles
         d = params.driver
-        lead, foll = own_lane_neighbours(self.sim.layout, sim_state.sorted_keys)
         li, fi = jnp.maximum(lead.slot, 0), jnp.maximum(foll.slot, 0)
         leader_gap = veh.x[li] - d.length - veh.x
         follower_gap = veh.x - d.length - veh.x[fi]

@@ -17,8 +17,8 @@ from zmerge_jax.config import Config
 from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
-from zmerge_jax.dynamics.neighbours import (KeyLayout, Neighbour, compact, find_neighbours, own_lane_neighbours,
-                                            sort_keys)
+from zmerge_jax.dynamics.neighbours import (INACTIVE_KEY, KeyLayout, Neighbour, compact, find_neighbours,
+                                            own_lane_neighbours, sort_keys)
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents, VehicleControl, VehicleState, make_params
 
@@ -54,7 +54,7 @@ class Simulator:
                            keep_right=zf, merge_blocked=zb, stopped=zb, lane_changes=zi, depart_step=zi)
         z = jnp.zeros((), jnp.int32)
         counters = Counters(**{name: z for name in Counters.__dataclass_fields__})
-        return SimState(vehicles=veh, sorted_keys=sort_keys(self.layout, veh.active, veh.lane, veh.x),
+        return SimState(vehicles=veh, sorted_keys=jnp.full((n,), INACTIVE_KEY, jnp.int32),  # = the sort of an empty road
                         backlog=jnp.zeros((self.num_lanes,), jnp.int32), step=z, next_id=z, counters=counters)
 
     def state_from_arrays(self, params: SimParams, x, v, lane, is_av=None, from_ramp=None, min_gap=None,

@@ -88,18 +88,22 @@ def neighbour_slots(layout: KeyLayout, veh: VehicleState, sorted_keys):
     return (lead, foll, l_lead, l_foll, r_lead, r_foll)
 
 
-def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys, rsu, rsu_visible=True):
+def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys, rsu, rsu_visible=True,
+            neighbours=None):
     """(N, 42) observations of every slot (meaningful for active AVs).
 
     ``rsu``: (N, 8) RSU numbers as received by each vehicle; ``rsu_visible`` False zeroes them (baseline-3).
-    ``sorted_keys`` must match ``veh`` (``neighbours.sort_keys``).
+    ``sorted_keys`` must match ``veh`` (``neighbours.sort_keys``); ``neighbours`` may pass
+    ``neighbour_slots(layout, veh, sorted_keys)`` when the caller has it already.
     """
     num_lanes = layout.num_lanes
+    if neighbours is None:
+        neighbours = neighbour_slots(layout, veh, sorted_keys)
     feats = _vehicle_features(params, veh, num_lanes)  # (N, 4)
     in_range = veh.active & (jnp.abs(veh.x - params.road.merge_start) <= params.v2x.v2x_range)
     rsu = jnp.where(in_range[:, None] & rsu_visible, rsu, 0.0)
     blocks = [rsu, feats]
-    for k, nb in enumerate(neighbour_slots(layout, veh, sorted_keys)):
+    for k, nb in enumerate(neighbours):
         j = jnp.maximum(nb.slot, 0)
         dx = veh.x[j] - veh.x
         present = nb.exists & (jnp.abs(dx) <= params.v2x.v2v_range)
@@ -125,16 +129,20 @@ class V2XChannel:
                    fresh=jnp.ones((latency_steps + 1,), bool),
                    received=jnp.broadcast_to(rsu, (num_slots, NUM_RSU)))
 
-    def update(self, key, params: SimParams, rsu, step, period_steps: int, joined) -> "V2XChannel":
+    def update(self, key, params: SimParams, rsu, step, period_steps: int, joined, lossy: bool = True) -> "V2XChannel":
         """Broadcast ``rsu`` if ``step`` is an update step; deliver the broadcast of ``latency`` steps ago.
 
-        ``joined``: (N,) slots that entered this step and start from the delivered value.
+        ``joined``: (N,) slots that entered this step and start from the delivered value. ``lossy`` False
+        (static) skips drawing packet losses when the configured loss is 0.
         """
         is_update = (step % period_steps) == 0
         history = jnp.concatenate([rsu[None], self.history[:-1]])
         fresh = jnp.concatenate([is_update[None], self.fresh[:-1]])
         delivered, arrives = history[-1], fresh[-1]
-        kept = jax.random.bernoulli(key, 1.0 - params.v2x.packet_loss, (self.received.shape[0],))
+        if lossy:
+            kept = jax.random.bernoulli(key, 1.0 - params.v2x.packet_loss, (self.received.shape[0],))
+        else:
+            kept = jnp.ones((self.received.shape[0],), bool)
         take = (arrives & kept) | joined
         received = jnp.where(take[:, None], delivered, self.received)
         return V2XChannel(history=history, fresh=fresh, received=received)

@@ -6,7 +6,7 @@ STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 DEMO_ENVS  ?= 256
 DEMO_STEPS ?= 3000
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo bench lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,8 +24,12 @@ test: install
 demo: install
 	$(VENV)/bin/zmerge simulate --config configs/default.yaml --envs $(DEMO_ENVS) --steps $(DEMO_STEPS) --plot results/demo
 
+lint: install
+	$(VENV)/bin/ruff check --select F,E9 zmerge_jax tests benchmarks
+
 bench: install
 	$(PY) benchmarks/sim_throughput.py
+	$(PY) benchmarks/env_throughput.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-if "--host-devices" in sys.argv:  # must be set before JAX starts
-    _n = sys.argv[sys.argv.index("--host-devices") + 1]
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_n}").strip()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _devices  # noqa: E402,F401  (--host-devices, before JAX starts)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

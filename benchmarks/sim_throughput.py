@@ -19,9 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-if "--host-devices" in sys.argv:  # must be set before JAX starts
-    _n = sys.argv[sys.argv.index("--host-devices") + 1]
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_n}").strip()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _devices  # noqa: E402,F401  (--host-devices, before JAX starts)
 
 import jax
 import jax.numpy as jnp
@@ -155,7 +154,6 @@ def main(argv=None):
 
 
 def machine() -> str:
-    import os
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
 
 

@@ -1,9 +1,9 @@
 """Invariants of the road model over random seeds, demands and penetration rates (hypothesis)."""
-from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from zmerge_jax.rollout import scan_steps
@@ -57,8 +57,6 @@ def test_invariants_hold_on_random_traffic(small, invariant_run, seed, mainline_
     # Exits happen only at the end of the mainline.
     assert (x[active & (lane >= 1)] < float(road.length) + float(road.speed_limit) * 0.1 + 1e-3).all()
 
-
-import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="module")

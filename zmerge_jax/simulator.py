@@ -162,7 +162,7 @@ class Simulator:
         if control is None:
             control = VehicleControl.none(self.num_slots)
         layout = self.layout
-        d, road = params.driver, params.road
+        road = params.road
         dt = params.sim.step_length
         veh = state.vehicles
 

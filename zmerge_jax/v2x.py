@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, find_neighbours, own_lane_neighbours
+from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours, own_lane_neighbours
 from zmerge_jax.metrics import queue_lengths
 from zmerge_jax.types import SimParams, VehicleState
 

@@ -7,8 +7,10 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
 - average speed: mean speed over all vehicle-steps on the segment (m/s);
 - collision rate: % of inserted AVs removed by a collision (and the count of all vehicles removed);
 - ramp success rate: % of resolved ramp vehicles that reached lane 1 without having stopped on the
-  acceleration lane (speed below ``stop_speed``) and without colliding; a ramp vehicle still on lane 0
-  at the end is unresolved and not counted;
+  acceleration lane (speed below ``stop_speed``) and without colliding. A ramp vehicle is resolved when
+  it merges (success), when it first stops on the acceleration lane (failure, even if it merges later)
+  or when a collision removes it before or in its merge step (failure); one still moving on lane 0 at
+  the end is unresolved and not counted;
 - queue length: the number of consecutive vehicles below ``queue_speed`` counted upstream from the
   most downstream vehicle of a zone; the acceleration lane (lane 0, merge_start..accel_lane_end) and the
   mainline in the pre-merging zone (warmup_end..merge_start, summed over the mainline lanes); also

@@ -180,6 +180,7 @@ class Simulator:
         exited = veh.active & (veh.lane >= 1) & (veh.x >= road.length) & ~collided_move
         on_accel = veh.active & (veh.lane == 0) & (veh.x >= road.merge_start)
         stopped = veh.stopped | (on_accel & (veh.v < params.metrics.stop_speed))
+        newly_stopped = stopped & ~veh.stopped  # a ramp vehicle that stops has failed; counted once, now
         gone = collided_move | exited
         veh = veh.replace(active=veh.active & ~gone, stopped=stopped)
         keys = compact(moved_keys, ~gone[layout.slot(moved_keys)] & (layout.lane(moved_keys) < self.num_lanes))
@@ -206,9 +207,10 @@ class Simulator:
 
         collided = collided_move | collided_lc
         merge_success = merged & ~veh.stopped & ~collided_lc
-        # Ramp vehicles that failed: removed by a collision before or in their merge step, or merged after stopping.
+        # Ramp vehicles fail when they first stop on the acceleration lane, or when a collision removes one that
+        # had not stopped before or in its merge step; each ramp vehicle is counted once, success or failure.
         ramp_pending = veh.from_ramp & ((veh.lane == 0) | merged)
-        ramp_failed = (collided & ramp_pending) | (merged & veh.stopped & ~collided_lc)
+        ramp_failed = newly_stopped | (collided & ramp_pending & ~veh.stopped)
         c = state.counters
         counters = Counters(
             inserted=c.inserted + jnp.sum(inserted),

@@ -173,7 +173,7 @@ class Counters:
     ramp_inserted: jax.Array
     ramp_merged: jax.Array     # ramp vehicles that reached lane 1
     ramp_success: jax.Array    # ... without having stopped and without a collision in that step
-    ramp_failed: jax.Array     # ramp vehicles removed by a collision before/in their merge, or merged after stopping
+    ramp_failed: jax.Array     # ramp vehicles that stopped on the acceleration lane, or collided before/in their merge
     lane_changes: jax.Array
 
 

@@ -23,8 +23,6 @@ cfg = load_config(Path(__file__).resolve().parents[2] / "configs/default.yaml", 
 sim, params = Simulator.from_config(cfg)
 final, m = rollout(sim, jax.random.PRNGKey(0), params, args.envs, args.steps)
 c = {f.name: np.asarray(getattr(final.counters, f.name), float) for f in dataclasses.fields(final.counters)}
-veh = final.vehicles
-still_stopped = np.asarray(veh.active & veh.from_ramp & (veh.lane == 0) & veh.stopped).sum(axis=1)
 speed = np.asarray(m["speed_sum"]) / np.maximum(np.asarray(m["active"]), 1)  # (E, T)
 window = int(30 / cfg.sim.step_length)
 windows = speed.reshape(args.envs, -1, window).mean(axis=2).mean(axis=0)
@@ -33,7 +31,7 @@ print(f"{args.envs} envs x {minutes:.0f} s, HV traffic at the default demand (me
 print(f"mainline inserted per lane: {(c['inserted'] - c['ramp_inserted']).mean() / cfg.road.mainline_lanes:.1f}")
 print(f"outflow veh/h: {c['exited'].mean() / minutes * 3600:.0f}")
 print(f"ramp inserted: {c['ramp_inserted'].mean():.1f}; merged: {c['ramp_merged'].mean():.1f}")
-stopped = c["ramp_failed"] + still_stopped
+stopped = c["ramp_failed"]  # counted when they first stop (no collisions in HV traffic)
 print(f"ramp vehicles that stopped on the acceleration lane: {stopped.mean():.1f} "
       f"({100 * stopped.sum() / c['ramp_inserted'].sum():.0f} % of ramp inserted)")
 print("mean speed per 30 s window:", " ".join(f"{w:.1f}" for w in windows), f"| mean {windows.mean():.2f}")

@@ -173,7 +173,7 @@ class Simulator:
         veh = veh.replace(x=x_next, v=v_next, accel=accel)
         # Order within a lane survives movement except where vehicles overlap (a collision).
         moved_keys = layout.keys(veh.active, veh.lane, veh.x)[layout.slot(state.sorted_keys)]
-        moved_keys = jnp.where(state.sorted_keys == jnp.iinfo(jnp.int32).max, state.sorted_keys, moved_keys)
+        moved_keys = jnp.where(state.sorted_keys == INACTIVE_KEY, state.sorted_keys, moved_keys)
         collided_move = self.detect_collisions(params, veh, leader, follower)
         dead_end = veh.active & (veh.lane == 0) & (veh.x > road.accel_lane_end)
         collided_move = collided_move | dead_end

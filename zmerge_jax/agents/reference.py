@@ -14,7 +14,6 @@ import jax.numpy as jnp
 
 from zmerge_jax.actions import HybridAction
 from zmerge_jax.dynamics.lane_change import is_safe
-from zmerge_jax.dynamics.neighbours import find_neighbours
 from zmerge_jax.env import EnvState, MergeEnv
 from zmerge_jax.methods import KEEP, LEFT, NUM_ACTIONS
 from zmerge_jax.types import SimParams
@@ -51,11 +50,9 @@ def random_policy(env: MergeEnv) -> Policy:
 def rule_policy(env: MergeEnv) -> Policy:
     """Merge left when the gap is safe, otherwise follow."""
     def policy(key, obs, state, params):
-        veh, keys = state.sim.vehicles, state.sim.sorted_keys
-        layout = env.sim.layout
-        slots = jnp.arange(veh.x.shape[0], dtype=jnp.int32)
+        veh = state.sim.vehicles
         merging = veh.active & (veh.lane == 0) & (veh.x >= params.road.merge_start)
-        lead, foll = find_neighbours(layout, keys, veh.x, slots, veh.lane + 1, merging)
+        _, _, lead, foll, _, _ = state.neighbours  # the observation's left leader and follower (v2x.NEIGHBOUR_ORDER)
         go = merging & is_safe(params, veh, lead, foll) & env.spec.action_mask[LEFT]
         action = _keep_all(veh.x.shape[0], env)
         return action._replace(kind=jnp.where(go, LEFT, KEEP).astype(jnp.int32))

@@ -74,15 +74,27 @@ agent:
   gap_max: 20.0
   multi_pass: false
 train:
-  num_envs: 1
-  episode_steps: 3000
-  total_steps: 1000000
-  batch_size: 64
-  buffer_size: 100000
+  num_envs: 1   # parallel training environments
+  total_steps: 1000000   # vectorised environment steps of the whole run
+  chunk_steps: 100   # steps per compiled chunk (progress, logs, checkpoints)
+  batch_size: 64   # transitions per gradient step
+  buffer_size: 100000   # replay buffer capacity, transitions
+  max_agent_share: 0.3   # the networks act for at most this share of all slots per step (packed); agents beyond it keep
+  learning_starts: 1000   # transitions in the buffer before the first gradient step
+  updates_per_step: 1   # gradient steps after each environment step
   gamma: 0.995
-  lr_actor: 0.0001
-  lr_q: 0.0001
-  epsilon_start: 1.0
+  lr_actor: 0.0001   # Adam learning rate of the parameter actor
+  lr_q: 0.0001   # Adam learning rate of the Q-network
+  grad_clip: 10   # global gradient-norm clip of both nets
+  huber_delta: 1   # Huber loss threshold
+  target_update: 35000   # gradient steps between hard target updates
+  epsilon_start: 1
   epsilon_end: 0.01
-  epsilon_decay: 0.999985
-  target_update: 35000
+  epsilon_decay: 0.999985   # epsilon = max(end, start * decay^step)
+  param_noise: 0.1   # std of Gaussian noise on the actor's parameters (in [-1, 1] units)
+  eval_every: 10000   # steps between greedy evaluations
+  eval_envs: 16   # environments per evaluation
+  eval_steps: 1000   # steps per evaluation (from an empty road)
+  eval_seed: 1000003   # PRNG seed of the evaluation roads, never used in training
+  eval_penetration_rate: 0.6   # penetration rate of the evaluation roads
+  checkpoint_every: 10000   # steps between checkpoints

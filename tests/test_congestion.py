@@ -1,6 +1,4 @@
 """At the default demand with PR 0 the segment congests and ramp vehicles queue; at low demand it flows."""
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,8 +12,11 @@ ENVS, STEPS = 4, 3000
 def summary(sim, params, seed):
     final, metrics = rollout(sim, jax.random.PRNGKey(seed), params, ENVS, STEPS)
     series = {k: np.asarray(v).sum(0) for k, v in metrics.items()}
-    counters = {f.name: np.asarray(getattr(final.counters, f.name)) for f in dataclasses.fields(final.counters)}
-    return summarize(series, counters, ENVS, STEPS, 0.1), series
+    summ = summarize(series, ENVS, STEPS, 0.1)
+    # The per-step counter increments add up to the final counters (nothing is lost between steps).
+    assert summ["collisions"] == float(np.sum(np.asarray(final.counters.collided)))
+    assert np.isclose(summ["inflow_veh_per_h"] * summ["simulated_hours"], float(np.sum(np.asarray(final.counters.inserted))))
+    return summ, series
 
 
 def test_default_demand_congests_and_the_ramp_queues(full):

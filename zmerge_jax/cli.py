@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -54,7 +53,7 @@ def cmd_simulate(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from zmerge_jax.metrics import summarize
+    from zmerge_jax.metrics import summarize, summarize_agents
     from zmerge_jax.rollout import ChunkedRollout
     from zmerge_jax.simulator import Simulator
 
@@ -91,9 +90,7 @@ def cmd_simulate(args) -> int:
     wall = time.perf_counter() - t0
     steps = num_chunks * chunk
     series = {k: np.concatenate([s[k] for s in sums]) for k in sums[0]}
-    sim_states = states if args.policy is None else states[1].sim
-    counters = {f.name: np.asarray(getattr(sim_states.counters, f.name)) for f in dataclasses.fields(sim_states.counters)}
-    summary = summarize(series, counters, args.envs, steps, cfg.sim.step_length)
+    summary = summarize(series, args.envs, steps, cfg.sim.step_length)
     summary["wall_s"] = wall
     summary["vehicle_steps_per_s"] = summary["vehicle_steps"] / wall
     summary["config"] = str(args.config)
@@ -101,13 +98,7 @@ def cmd_simulate(args) -> int:
     summary["policy"] = args.policy
     summary["method"] = cfg.env.method if args.policy else None
     if args.policy is not None:
-        agent_steps = float(series["agent_steps"].sum())
-        summary["agent_steps"] = agent_steps
-        summary["reward_per_agent_step"] = float(series["reward_sum"].sum()) / max(agent_steps, 1.0)
-        summary["reward_terms_per_agent_step"] = {
-            k[len("reward_"):]: float(series[k].sum()) / max(agent_steps, 1.0)
-            for k in series if k.startswith("reward_") and k != "reward_sum"}
-        summary["invalid_action_share_pct"] = 100.0 * float(series["invalid_actions"].sum()) / max(agent_steps, 1.0)
+        summary.update(summarize_agents(series))
     if args.plot is not None:
         from zmerge_jax.rollout import Trajectory
         from zmerge_jax.viz import space_time_diagram, speed_over_time

@@ -184,20 +184,46 @@ class AgentConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Double P-DQN training (the paper's table; rescaled in the fast config)."""
+    """Multi-agent Double P-DQN training (the paper's table; rescaled in ``configs/fast.yaml``).
 
-    num_envs: int = _f(1, 1, 1_000_000)
-    episode_steps: int = _f(3000, 1, 10_000_000)
-    total_steps: int = _f(1_000_000, 1, 10**12)
-    batch_size: int = _f(64, 1, 1_000_000)
-    buffer_size: int = _f(100_000, 1, 100_000_000)
+    A *step* is one vectorised environment step: all ``num_envs`` environments advance by one dt and every
+    active agent adds one transition to the shared buffer. Schedules (epsilon, evaluation, checkpoints)
+    count steps; the target update counts gradient steps.
+    """
+
+    num_envs: int = _f(1, 1, 1_000_000, doc="parallel training environments")
+    total_steps: int = _f(1_000_000, 1, 10**12, doc="vectorised environment steps of the whole run")
+    chunk_steps: int = _f(100, 1, 1_000_000, doc="steps per compiled chunk (progress, logs, checkpoints)")
+    batch_size: int = _f(64, 1, 1_000_000, doc="transitions per gradient step")
+    buffer_size: int = _f(100_000, 1, 100_000_000, doc="replay buffer capacity, transitions")
+    max_agent_share: float = _f(0.3, 0.0, 1.0, lo_open=True,
+                                doc="the networks act for at most this share of all slots per step (packed); "
+                                    "agents beyond it keep")
+    learning_starts: int = _f(1_000, 0, 100_000_000, doc="transitions in the buffer before the first gradient step")
+    updates_per_step: int = _f(1, 0, 1_000, doc="gradient steps after each environment step")
     gamma: float = _f(0.995, 0.0, 1.0)
-    lr_actor: float = _f(1e-4, 0.0, 1.0, lo_open=True)
-    lr_q: float = _f(1e-4, 0.0, 1.0, lo_open=True)
+    lr_actor: float = _f(1e-4, 0.0, 1.0, lo_open=True, doc="Adam learning rate of the parameter actor")
+    lr_q: float = _f(1e-4, 0.0, 1.0, lo_open=True, doc="Adam learning rate of the Q-network")
+    grad_clip: float = _f(10.0, 0.0, 1e6, lo_open=True, doc="global gradient-norm clip of both nets")
+    huber_delta: float = _f(1.0, 0.0, 1e6, lo_open=True, doc="Huber loss threshold")
+    target_update: int = _f(35_000, 1, 10**12, doc="gradient steps between hard target updates")
     epsilon_start: float = _f(1.0, 0.0, 1.0)
     epsilon_end: float = _f(0.01, 0.0, 1.0)
-    epsilon_decay: float = _f(0.999985, 0.0, 1.0)
-    target_update: int = _f(35_000, 1, 10**12)
+    epsilon_decay: float = _f(0.999985, 0.0, 1.0, doc="epsilon = max(end, start * decay^step)")
+    param_noise: float = _f(0.1, 0.0, 10.0, doc="std of Gaussian noise on the actor's parameters (in [-1, 1] units)")
+    eval_every: int = _f(10_000, 1, 10**12, doc="steps between greedy evaluations")
+    eval_envs: int = _f(16, 1, 1_000_000, doc="environments per evaluation")
+    eval_steps: int = _f(1_000, 1, 10_000_000, doc="steps per evaluation (from an empty road)")
+    eval_seed: int = _f(1_000_003, 0, 2**31 - 1, doc="PRNG seed of the evaluation roads, never used in training")
+    eval_penetration_rate: float = _f(0.6, 0.0, 1.0, doc="penetration rate of the evaluation roads")
+    checkpoint_every: int = _f(10_000, 1, 10**12, doc="steps between checkpoints")
+
+    def check(self, key: str) -> None:
+        if self.epsilon_end > self.epsilon_start:
+            raise ConfigError(f"{key}.epsilon_end ({self.epsilon_end}) must be <= {key}.epsilon_start "
+                              f"({self.epsilon_start})")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(f"{key}.batch_size ({self.batch_size}) must be <= {key}.buffer_size ({self.buffer_size})")
 
 
 @dataclass(frozen=True)
@@ -220,6 +246,14 @@ class Config:
         d = self.driver
         if d.length + d.min_gap >= self.road.length:
             raise ConfigError("driver.length + driver.min_gap must be shorter than road.length")
+        t = self.train
+        per_step = t.num_envs * self.traffic.max_vehicles
+        if t.buffer_size < per_step:
+            raise ConfigError(f"train.buffer_size ({t.buffer_size}) must hold one step of every slot: at least "
+                              f"train.num_envs x traffic.max_vehicles = {per_step}")
+        if t.eval_seed == self.seed:
+            raise ConfigError(f"train.eval_seed must differ from seed ({self.seed}): evaluation roads are never "
+                              "used in training")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -21,6 +21,8 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -73,13 +75,23 @@ def step_metrics(params: SimParams, prev: SimState, state: SimState, events: Ste
         inserted=jnp.sum(events.inserted),
         merges=jnp.sum(events.merged),
         lane_changes=jnp.sum(events.lane_change != 0),
+        **counter_increments(prev, state),
     )
 
 
-def summarize(series: dict, final_counters: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
-    """Reported figures from per-step sums over environments (``series[k]``: (T,)) and final counters."""
+COUNT_PREFIX = "count_"
+
+
+def counter_increments(prev: SimState, state: SimState) -> dict:
+    """Each ``Counters`` field's increase over one step (``count_<name>``), so totals survive auto-resets."""
+    return {COUNT_PREFIX + f.name: getattr(state.counters, f.name) - getattr(prev.counters, f.name)
+            for f in dataclasses.fields(state.counters)}
+
+
+def summarize(series: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
+    """Reported figures from per-step sums over environments (``series[k]``: (T,) from ``step_metrics``)."""
     s = {k: np.asarray(v, dtype=np.float64) for k, v in series.items()}
-    c = {k: float(np.sum(np.asarray(v))) for k, v in final_counters.items()}
+    c = {k[len(COUNT_PREFIX):]: float(v.sum()) for k, v in s.items() if k.startswith(COUNT_PREFIX)}
     veh_steps = s["active"].sum()
     hours = num_envs * num_steps * step_length / 3600.0
     resolved = c["ramp_success"] + c["ramp_failed"]
@@ -111,4 +123,18 @@ def summarize(series: dict, final_counters: dict, num_envs: int, num_steps: int,
         "share_above_acceptable_pct": ratio(s["above_acceptable"].sum(), veh_steps, 100.0),
         "mean_abs_jerk_mps3": ratio(s["jerk_sum"].sum(), s["jerk_count"].sum()),
         "lane_changes_per_veh": ratio(c["lane_changes"], c["inserted"]),
+    }
+
+
+def summarize_agents(series: dict) -> dict:
+    """The agents' figures from ``rollout.env_step_metrics`` sums: reward per agent-step (total and per term)
+    and the share of actions the profiler replaced."""
+    agent_steps = float(np.sum(series["agent_steps"]))
+    per = lambda k: float(np.sum(series[k])) / max(agent_steps, 1.0)  # noqa: E731
+    return {
+        "agent_steps": agent_steps,
+        "reward_per_agent_step": per("reward_sum"),
+        "reward_terms_per_agent_step": {k[len("reward_"):]: per(k) for k in series
+                                        if k.startswith("reward_") and k != "reward_sum"},
+        "invalid_action_share_pct": 100.0 * per("invalid_actions"),
     }

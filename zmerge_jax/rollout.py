@@ -67,6 +67,16 @@ def env_sharding(num_envs: int):
     return NamedSharding(Mesh(np.array(devices), ("env",)), PartitionSpec("env"))
 
 
+def env_step_metrics(env, params: SimParams, state, reward, done, info) -> dict:
+    """One environment step's scalars: the simulator's ``step_metrics`` plus the agents' reward sums (total and
+    per term), agent-steps, dones and invalid-action counts."""
+    m = step_metrics(params, state.sim, info["sim_state"], info["events"], env.sim.num_lanes)
+    m.update(reward_sum=jnp.sum(reward), agent_steps=jnp.sum(info["agents"]),
+             agent_dones=jnp.sum(done), invalid_actions=sum(info["invalid_actions"].values()),
+             **{f"reward_{name}": jnp.sum(v) for name, v in info["reward_terms"].items()})
+    return m
+
+
 def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_steps: int, record: bool = False):
     """``num_steps`` steps of one multi-agent environment driven by ``policy``.
 
@@ -78,15 +88,21 @@ def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_st
         k_policy, k_step = jax.random.split(k)
         action = policy(k_policy, obs, state, params)
         obs2, state2, reward, done, info = env.step(k_step, state, action, params)
-        m = step_metrics(params, state.sim, info["sim_state"], info["events"], env.sim.num_lanes)
-        m.update(reward_sum=jnp.sum(reward), agent_steps=jnp.sum(info["agents"]),
-                 agent_dones=jnp.sum(done), invalid_actions=sum(info["invalid_actions"].values()),
-                 **{f"reward_{name}": jnp.sum(v) for name, v in info["reward_terms"].items()})
+        m = env_step_metrics(env, params, state, reward, done, info)
         v = state2.sim.vehicles
         traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
         return (obs2, state2), (m, traj)
 
     return jax.lax.scan(body, carry, jax.random.split(key, num_steps))
+
+
+def policy_rollout(env, policy, params: SimParams, num_envs: int, num_steps: int, key: jax.Array):
+    """``policy`` on ``num_envs`` fresh roads for ``num_steps`` steps: ``env_step_metrics`` per step (T,),
+    summed over the environments. The evaluation of learned and reference policies alike."""
+    k_reset, k_run = jax.random.split(key)
+    carry = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), params)
+    run = jax.vmap(lambda c, k: scan_env_steps(env, policy, params, c, k, num_steps)[1][0])
+    return {k: jnp.sum(v, axis=0) for k, v in run(carry, jax.random.split(k_run, num_envs)).items()}
 
 
 class ChunkedRollout:

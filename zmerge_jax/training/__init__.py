@@ -1,0 +1,1 @@
+"""Multi-agent Double P-DQN: networks, replay buffer, losses, the jitted training loop, checkpoints."""

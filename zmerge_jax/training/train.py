@@ -1,0 +1,209 @@
+"""The training loop, jitted end to end: E environments vmapped, chunks of ``lax.scan`` steps.
+
+    trainer = Trainer(cfg)
+    state = trainer.init(key)
+    state, per_step = trainer.run_chunk(state)      # cfg.train.chunk_steps steps, one compiled function
+    series = trainer.evaluate(state.learner, key)   # the greedy policy on evaluation roads
+
+    train = make_train(cfg); state, per_step = train(key)   # the whole run as one pure function
+
+One step: the agents' observations are packed (all active AV slots of all environments, in order, into
+``capacity`` rows: the networks run on agents only, not on the empty or human-driven slots), the
+exploring policy acts, every environment steps, the agents' transitions go to the shared buffer and
+``updates_per_step`` gradient steps follow once the buffer holds ``learning_starts`` transitions.
+Agents beyond ``capacity`` in one step (counted in ``agents_dropped``) keep (IDM) and store nothing.
+The environment batch is sharded over the available devices (``rollout.env_sharding``); the learner and
+the buffer are replicated.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from zmerge_jax.config import Config
+from zmerge_jax.env import EnvState, MergeEnv
+from zmerge_jax.methods import KEEP
+from zmerge_jax.rollout import env_sharding, env_step_metrics, policy_rollout
+from zmerge_jax.training.buffer import ReplayBuffer, Transition, buffer_add, buffer_init, buffer_sample
+from zmerge_jax.training.networks import NUM_PARAMS, make_action
+from zmerge_jax.training.pdqn import PDQN, Learner
+from zmerge_jax.types import SimParams
+from zmerge_jax.v2x import OBS_DIM
+
+UPDATE_KEYS = ("q_loss", "actor_loss", "q_mean", "target_mean", "q_grad_norm", "actor_grad_norm")
+
+
+@struct.dataclass
+class TrainState:
+    learner: Learner
+    buffer: ReplayBuffer
+    env_state: EnvState  # leaves with a leading E axis
+    obs: jax.Array       # (E, N, D)
+    key: jax.Array
+    step: jax.Array      # () int32 vectorised environment steps taken
+
+
+def epsilon_at(cfg: Config, step):
+    t = cfg.train
+    return jnp.maximum(t.epsilon_end, t.epsilon_start * jnp.power(jnp.float32(t.epsilon_decay), step))
+
+
+def with_penetration_rate(params: SimParams, rate: float) -> SimParams:
+    return params.replace(traffic=params.traffic.replace(penetration_rate=jnp.float32(rate)))
+
+
+def pack_agents(agents, capacity: int):
+    """Flat indices of the first ``capacity`` True entries of ``agents`` (any shape) and their validity."""
+    flat = agents.reshape(-1)
+    (idx,) = jnp.nonzero(flat, size=capacity, fill_value=flat.shape[0])
+    return idx, idx < flat.shape[0]
+
+
+def act_packed(agent_fn, obs, agents, capacity: int, limits):
+    """Run ``agent_fn(obs_rows) -> (kind, x)`` on the packed agents; every other slot keeps.
+
+    Returns (HybridAction of agents' shape, (idx, valid, obs_rows, kind_rows, x_rows)).
+    """
+    n_flat = agents.size
+    idx, valid = pack_agents(agents, capacity)
+    rows = jnp.minimum(idx, n_flat - 1)
+    obs_rows = obs.reshape(n_flat, obs.shape[-1])[rows]
+    kind_rows, x_rows = agent_fn(obs_rows)
+    kind = jnp.full((n_flat,), KEEP, jnp.int32).at[idx].set(kind_rows, mode="drop")
+    x = jnp.zeros((n_flat, NUM_PARAMS), jnp.float32).at[idx].set(x_rows, mode="drop")
+    action = make_action(kind.reshape(agents.shape), x.reshape(agents.shape + (NUM_PARAMS,)), limits)
+    return action, (rows, valid, obs_rows, kind_rows, x_rows)
+
+
+class Trainer:
+    """Everything static about one training run; the methods are pure and jit-compiled once."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        t = cfg.train
+        self.env, self.params = MergeEnv.from_config(cfg)
+        self.eval_params = with_penetration_rate(self.params, t.eval_penetration_rate)
+        self.agent = PDQN.from_config(cfg, OBS_DIM)
+        self.num_envs, self.num_slots = t.num_envs, self.env.num_agents
+        self.capacity = min(self.num_envs * self.num_slots, math.ceil(t.max_agent_share * self.num_envs * self.num_slots))
+        self.eval_capacity = min(t.eval_envs * self.num_slots, math.ceil(t.max_agent_share * t.eval_envs * self.num_slots))
+        self.sharding = env_sharding(self.num_envs)
+        self.init = jax.jit(self._init)
+        self.run_chunk = jax.jit(self._run_chunk, donate_argnums=0)
+        self.evaluate = jax.jit(self._evaluate)
+
+    # ----------------------------------------------------------------------------------------------
+    def _shard(self, tree):
+        if self.sharding is None:
+            return tree
+        return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, self.sharding), tree)
+
+    def _reset_envs(self, key, num_envs: int, params: SimParams):
+        return jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+
+    def _init(self, key) -> TrainState:
+        k_learner, k_env, k_run = jax.random.split(key, 3)
+        obs, env_state = self._shard(self._reset_envs(k_env, self.num_envs, self.params))
+        buffer = buffer_init(self.cfg.train.buffer_size, OBS_DIM, NUM_PARAMS)
+        return TrainState(learner=self.agent.init(k_learner), buffer=buffer, env_state=env_state, obs=obs,
+                          key=k_run, step=jnp.zeros((), jnp.int32))
+
+    def _env_step(self, key, env_state, obs, agent_fn, capacity, params):
+        """One step of all environments with ``agent_fn`` acting for the packed agents."""
+        action, packed = act_packed(agent_fn, obs, env_state.agents, capacity, self.env.limits)
+        keys = jax.random.split(key, obs.shape[0])
+        obs2, env_state2, reward, done, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
+            keys, env_state, action, params)
+        metrics = jax.vmap(lambda s, r, d, i: env_step_metrics(self.env, params, s, r, d, i))(
+            env_state, reward, done, info)
+        metrics = {k: jnp.sum(v) for k, v in metrics.items()}
+        metrics["agents_dropped"] = jnp.sum(env_state.agents) - jnp.sum(packed[1])
+        return obs2, env_state2, reward, done, info, packed, metrics
+
+    def _updates(self, learner: Learner, buffer: ReplayBuffer, key):
+        t = self.cfg.train
+
+        def one(lrn, k):
+            return self.agent.update(lrn, buffer_sample(buffer, k, t.batch_size))
+
+        def run(args):
+            lrn, k = args
+            lrn, info = jax.lax.scan(one, lrn, jax.random.split(k, t.updates_per_step))
+            return lrn, {name: jnp.mean(v) for name, v in info.items()}
+
+        def skip(args):
+            return args[0], {name: jnp.zeros((), jnp.float32) for name in UPDATE_KEYS}
+
+        if t.updates_per_step == 0:
+            return skip((learner, key)) + (jnp.bool_(False),)
+        ready = buffer.size >= t.learning_starts
+        learner, info = jax.lax.cond(ready, run, skip, (learner, key))
+        return learner, info, ready
+
+    def train_step(self, ts: TrainState, _=None):
+        """One vectorised environment step, its transitions stored, then the gradient steps."""
+        t = self.cfg.train
+        key, k_act, k_env, k_upd = jax.random.split(ts.key, 4)
+        eps = epsilon_at(self.cfg, ts.step)
+        lrn = ts.learner
+
+        def explore(obs_rows):
+            return self.agent.explore(k_act, lrn.actor, lrn.q, obs_rows, eps, t.param_noise)
+
+        obs2, env_state2, reward, done, info, packed, metrics = self._env_step(
+            k_env, ts.env_state, ts.obs, explore, self.capacity, self.params)
+        rows, valid, obs_rows, kind_rows, x_rows = packed
+        flat = lambda a: a.reshape((-1,) + a.shape[2:])[rows]  # noqa: E731  (E, N, ...) -> packed rows
+        next_obs = jnp.where(info["truncated"][:, None, None], info["final_obs"], obs2)
+        transitions = Transition(obs=obs_rows, kind=kind_rows, x=x_rows, reward=flat(reward), next_obs=flat(next_obs),
+                                 terminal=flat(done), vehicle_id=flat(info["vehicle_id"]),
+                                 next_vehicle_id=flat(info["sim_state"].vehicles.vehicle_id))
+        buffer = buffer_add(ts.buffer, transitions, valid)
+        learner, upd, ready = self._updates(lrn, buffer, k_upd)
+        metrics.update(upd, epsilon=eps, buffer_size=buffer.size, learning=ready,
+                       transitions=jnp.sum(valid))
+        ts = TrainState(learner=learner, buffer=buffer, env_state=self._shard(env_state2), obs=self._shard(obs2),
+                        key=key, step=ts.step + 1)
+        return ts, metrics
+
+    def _run_chunk(self, ts: TrainState):
+        """``train.chunk_steps`` steps; returns (state, per-step metrics of shape (chunk_steps,))."""
+        return jax.lax.scan(self.train_step, ts, None, length=self.cfg.train.chunk_steps)
+
+    # ----------------------------------------------------------------------------------------------
+    def policy(self, learner: Learner, capacity: int | None = None):
+        """The greedy policy of ``learner`` as a ``Policy`` of one environment (``agents.reference``)."""
+        return greedy_policy(self.agent, learner.actor, learner.q, self.env.limits,
+                             capacity or math.ceil(self.cfg.train.max_agent_share * self.num_slots))
+
+    def _evaluate(self, learner: Learner, key):
+        """The greedy policy on ``eval_envs`` fresh roads at the evaluation penetration rate for ``eval_steps``
+        steps: per-step metrics (T,) summed over the environments (``rollout.policy_rollout``)."""
+        t = self.cfg.train
+        return policy_rollout(self.env, self.policy(learner), self.eval_params, t.eval_envs, t.eval_steps, key)
+
+
+def greedy_policy(agent: PDQN, actor, q, limits, capacity: int):
+    """``policy(key, obs, state, params) -> HybridAction``: the greedy P-DQN action for the environment's agents
+    (packed into ``capacity`` rows), keep for every other slot."""
+    def policy(key, obs, state, params):
+        def greedy(obs_rows):
+            kind, x, _ = agent.greedy(actor, q, obs_rows)
+            return kind, x
+        return act_packed(greedy, obs, state.agents, min(capacity, obs.shape[0]), limits)[0]
+    return policy
+
+
+def make_train(cfg: Config):
+    """``train(key) -> (TrainState, per-step metrics)``: the whole run of ``train.total_steps`` steps as one
+    pure, jittable function (no evaluation, logs or checkpoints: ``zmerge_jax.training.loop`` adds those)."""
+    trainer = Trainer(cfg)
+
+    def train(key):
+        ts = trainer._init(key)
+        return jax.lax.scan(trainer.train_step, ts, None, length=cfg.train.total_steps)
+
+    return train

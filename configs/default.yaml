@@ -66,6 +66,7 @@ reward:
   comfort_accel: 2.6
   speed_min: 0.0
   lateral_min: 0.5
+  collision_penalty: 0.0     # extra, unsquashed penalty in a collision step (0 = the paper's reward)
 agent:
   hidden: [256, 512, 512, 128]
   accel_min: -4.5

@@ -1,4 +1,9 @@
-"""Command line: ``zmerge simulate --config configs/default.yaml --envs E --steps N [--json] [--plot DIR]``."""
+"""Command line.
+
+    zmerge simulate --config configs/default.yaml --envs E --steps N [--policy keep|random|rule] [--json] [--plot DIR]
+    zmerge train --config configs/fast.yaml --method zmerge --out runs/NAME [--resume] [--max-minutes M]
+    zmerge eval --checkpoint runs/NAME [--pr 0.6] [--episodes N] [--json]
+"""
 from __future__ import annotations
 
 import argparse
@@ -29,9 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="zmerge", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run the fast simulator and print a metrics summary")
-    sim.add_argument("--config", default=DEFAULT_CONFIG, help="YAML config (default: %(default)s)")
-    sim.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a config key, e.g. --set traffic.penetration_rate=0.4 (repeatable)")
+    _config_args(sim)
     sim.add_argument("--envs", type=_positive_int("--envs"), default=64, help="parallel environments")
     sim.add_argument("--steps", type=_positive_int("--steps"), default=3000, help="steps of dt per environment")
     sim.add_argument("--seed", type=int, default=None, help="PRNG seed (default: config seed)")
@@ -43,9 +46,119 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--policy", choices=("keep", "random", "rule"), default=None,
                      help="drive the AVs with a reference policy in the multi-agent environment "
                           "(default: no policy, AVs drive as HVs in the bare simulator)")
-    sim.add_argument("--method", choices=("zmerge", "baseline1", "baseline2", "baseline3", "hv"), default=None,
+    sim.add_argument("--method", choices=METHOD_CHOICES, default=None,
                      help="method whose action and observation masks apply (default: the config's env.method)")
+    tr = sub.add_parser("train", help="train a method with multi-agent Double P-DQN")
+    _config_args(tr)
+    tr.add_argument("--method", choices=METHOD_CHOICES, default=None, help="method to train (default: the config's env.method)")
+    tr.add_argument("--out", type=Path, required=True, help="run folder (logs, checkpoints, learning curve)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    tr.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this wall-clock time")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    ev = sub.add_parser("eval", help="score a trained policy in the fast simulator beside the keep and rule policies")
+    ev.add_argument("--checkpoint", type=Path, required=True, help="run folder or checkpoint file")
+    ev.add_argument("--pr", type=float, default=None, help="penetration rate (default: the run's train.eval_penetration_rate)")
+    ev.add_argument("--episodes", type=_positive_int("--episodes"), default=None,
+                    help="evaluation roads, one episode each (default: the run's train.eval_envs)")
+    ev.add_argument("--steps", type=_positive_int("--steps"), default=None,
+                    help="steps per episode (default: the run's train.eval_steps)")
+    ev.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's train.eval_seed)")
+    ev.add_argument("--json", action="store_true", help="print the results as JSON")
     return parser
+
+
+METHOD_CHOICES = ("zmerge", "baseline1", "baseline2", "baseline3", "hv")
+
+
+def _config_args(p):
+    p.add_argument("--config", default=DEFAULT_CONFIG, help="YAML config (default: %(default)s)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set traffic.penetration_rate=0.4 (repeatable)")
+
+
+def cmd_train(args) -> int:
+    from zmerge_jax.training.loop import run_training
+
+    overrides = list(args.overrides) + ([f"env.method={args.method}"] if args.method else [])
+    cfg = load_config(args.config, overrides)
+    if cfg.env.method == "hv":
+        raise ConfigError("env.method = 'hv' has no agents to train; choose zmerge, baseline1, baseline2 or baseline3")
+    max_s = None if args.max_minutes is None else 60.0 * args.max_minutes
+    summary = run_training(cfg, args.out, resume=args.resume, progress=not (args.no_progress or args.json),
+                           max_seconds=max_s)
+    if args.json:
+        print(json.dumps(summary, indent=2, default=float))
+    else:
+        print(format_comparison({"learned": summary["final_eval"], **summary["references"]},
+                                f"{summary['method']} after {summary['step']} steps ({summary['wall_s'] / 60:.1f} min, "
+                                f"stopped by {summary['stopped_by']}); beats rule: {summary['beats_rule']}"))
+        print(f"run folder: {summary['run']} (learning_curve.png, train.csv, eval.csv, tb/)")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    import jax
+
+    from zmerge_jax import config as config_mod
+    from zmerge_jax.training.checkpoint import load_policy
+    from zmerge_jax.training.loop import beats, evaluate_references, flat_summary
+    from zmerge_jax.training.train import Trainer
+
+    cfg, _ = load_policy(args.checkpoint)  # the run's configuration (the policy is loaded below, packed)
+    t = cfg.train
+    train_over = dict(eval_envs=args.episodes or t.eval_envs, eval_steps=args.steps or t.eval_steps,
+                      eval_seed=t.eval_seed if args.seed is None else args.seed,
+                      eval_penetration_rate=t.eval_penetration_rate if args.pr is None else args.pr)
+    cfg = config_mod.replace(cfg, train=train_over)
+    trainer = Trainer(cfg)
+    _, policy = load_policy(args.checkpoint, capacity=math.ceil(t.max_agent_share * trainer.num_slots))
+    key = jax.random.PRNGKey(cfg.train.eval_seed)
+    from zmerge_jax.rollout import policy_rollout
+    series = jax.jit(lambda k: policy_rollout(trainer.env, policy, trainer.eval_params, cfg.train.eval_envs,
+                                              cfg.train.eval_steps, k))(key)
+    results = {"learned": flat_summary(jax.device_get(series), cfg.train.eval_envs, cfg.train.eval_steps,
+                                       cfg.sim.step_length)}
+    results.update(evaluate_references(trainer, key))
+    out = dict(checkpoint=str(args.checkpoint), method=cfg.env.method, penetration_rate=cfg.train.eval_penetration_rate,
+               episodes=cfg.train.eval_envs, steps=cfg.train.eval_steps, seed=cfg.train.eval_seed, results=results,
+               beats_rule=beats(results["learned"], results["rule"]))
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+    else:
+        print(format_comparison(results, f"{cfg.env.method} from {args.checkpoint} at PR {out['penetration_rate']}, "
+                                         f"{out['episodes']} episodes x {out['steps']} steps, seed {out['seed']}; "
+                                         f"beats rule: {out['beats_rule']}"))
+    return 0
+
+
+COMPARISON_ROWS = (
+    ("ramp success rate, %", "ramp_success_rate_pct", "{:.1f}"),
+    ("average speed, m/s", "average_speed_mps", "{:.2f}"),
+    ("AV average speed, m/s", "av_average_speed_mps", "{:.2f}"),
+    ("AV collision rate, %", "av_collision_rate_pct", "{:.2f}"),
+    ("collisions (vehicles)", "collisions", "{:.0f}"),
+    ("queue, acceleration lane", "queue_accel_lane_mean", "{:.2f}"),
+    ("queue, pre-merging", "queue_premerge_mean", "{:.2f}"),
+    ("outflow, veh/h per env", "outflow_veh_per_h", "{:.0f}"),
+    ("|a| > 1.47 m/s^2, %", "share_above_comfort_pct", "{:.1f}"),
+    ("|a| > 2.12 m/s^2, %", "share_above_acceptable_pct", "{:.1f}"),
+    ("|jerk|, m/s^3", "mean_abs_jerk_mps3", "{:.2f}"),
+    ("reward per agent-step", "reward_per_agent_step", "{:.4f}"),
+    ("invalid actions, %", "invalid_action_share_pct", "{:.2f}"),
+)
+
+
+def format_comparison(results: dict, title: str) -> str:
+    """A table of the DESIGN.md metrics, one column per policy."""
+    names = list(results)
+    width = max(len(r[0]) for r in COMPARISON_ROWS)
+    lines = [title, f"{'':<{width}}  " + "  ".join(f"{n:>10}" for n in names)]
+    for label, key, fmt in COMPARISON_ROWS:
+        cells = [fmt.format(results[n].get(key, float("nan"))) for n in names]
+        lines.append(f"{label:<{width}}  " + "  ".join(f"{c:>10}" for c in cells))
+    return "\n".join(lines)
 
 
 def cmd_simulate(args) -> int:
@@ -154,9 +267,19 @@ def main(argv=None) -> int:
     try:
         if args.command == "simulate":
             return cmd_simulate(args)
+        if args.command == "train":
+            return cmd_train(args)
+        if args.command == "eval":
+            return cmd_eval(args)
     except ConfigError as err:
         print(f"zmerge: config error: {err}", file=sys.stderr)
         return 2
+    except Exception as err:
+        from zmerge_jax.training.checkpoint import CheckpointError
+        if isinstance(err, CheckpointError):
+            print(f"zmerge: checkpoint error: {err}", file=sys.stderr)
+            return 2
+        raise
     parser.error(f"unknown command {args.command}")
     return 2
 

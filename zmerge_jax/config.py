@@ -145,6 +145,8 @@ class RewardConfig:
     comfort_accel: float = _f(2.6, 0.0, 30.0, lo_open=True, doc="|a| above this is penalised, m/s^2")
     speed_min: float = _f(0.0, 0.0, 100.0, doc="lower speed bound of the efficiency terms (upper: road.speed_limit), m/s")
     lateral_min: float = _f(0.5, 0.0, 100.0, lo_open=True, doc="floor of the lateral distance in -threshold/D, m")
+    collision_penalty: float = _f(0.0, 0.0, 1e6, doc="extra, unsquashed penalty in the step an agent collides "
+                                                      "(0 = the paper's reward; see docs/training.md)")
 
 
 METHODS = ("zmerge", "baseline1", "baseline2", "baseline3", "hv")

@@ -42,7 +42,8 @@ are marked *choice*):
 - lane_change = -1 if the vehicle changed lane in this step, else 0.
 
 The total is the paper's squashed weighted sum, sum_k w_k tanh(r_k), with the weights
-``w_efficiency, w_safety, w_comfort, w_queue, w_deadlock, w_lane_change`` of ``RewardParams``.
+``w_efficiency, w_safety, w_comfort, w_queue, w_deadlock, w_lane_change`` of ``RewardParams``, minus the
+optional ``collision_penalty`` in a collision step (``compute_reward``).
 
 Every division and exponential is guarded with ``jnp.where`` on the safe branch (zero accel, equal
 speeds, infinite lateral gaps, missing leaders), so values and gradients stay finite.
@@ -169,6 +170,12 @@ def squashed_total(p: RewardParams, terms: dict[str, jax.Array]) -> jax.Array:
 
 
 def compute_reward(p: RewardParams, road: RoadParams, inp: RewardInputs) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """(total (N,), raw terms dict of (N,)): ``squashed_total`` of ``reward_terms``."""
+    """(total (N,), raw terms dict of (N,)): ``squashed_total`` of ``reward_terms``, minus ``collision_penalty``
+    where the vehicle collided.
+
+    *choice*: every term is <= 0 and a collision ends the agent's episode, so with the paper's reward alone a
+    crash also ends all future penalties and can look attractive to a learner; ``collision_penalty`` (0 by
+    default, the paper's form) prices that in. ``configs/fast.yaml`` sets it (docs/training.md).
+    """
     terms = reward_terms(p, road, inp)
-    return squashed_total(p, terms), terms
+    return squashed_total(p, terms) - p.collision_penalty * jnp.asarray(inp.collided, jnp.float32), terms

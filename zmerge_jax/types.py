@@ -86,6 +86,7 @@ class RewardParams:
     comfort_accel: jax.Array      # m/s^2
     speed_min: jax.Array          # m/s
     lateral_min: jax.Array        # m
+    collision_penalty: jax.Array  # () added unsquashed in a collision step
 
 
 @struct.dataclass

@@ -140,5 +140,5 @@ class PDQN:
         learner = Learner(actor=actor, q=q, actor_target=pick(actor, learner.actor_target),
                           q_target=pick(q, learner.q_target), opt_actor=opt_actor, opt_q=opt_q, updates=updates)
         info = dict(q_loss=q_loss, actor_loss=a_loss, q_mean=jnp.mean(q_taken), target_mean=jnp.mean(y),
-                    q_grad_norm=optax.global_norm(q_grads), actor_grad_norm=optax.global_norm(a_grads))
+                    q_grad_norm=optax.tree.norm(q_grads), actor_grad_norm=optax.tree.norm(a_grads))
         return learner, info

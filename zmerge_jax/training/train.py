@@ -92,7 +92,7 @@ class Trainer:
         self.eval_capacity = min(t.eval_envs * self.num_slots, math.ceil(t.max_agent_share * t.eval_envs * self.num_slots))
         self.sharding = env_sharding(self.num_envs)
         self.init = jax.jit(self._init)
-        self.run_chunk = jax.jit(self._run_chunk, donate_argnums=0)
+        self.run_chunk = jax.jit(self._run_chunk)  # no donation: Ctrl-C can still save the last state
         self.evaluate = jax.jit(self._evaluate)
 
     # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,30 @@
+# Trains the zmerge method in about 10 minutes on 2 CPU cores (docs/results.md has the measured curves).
+# The scenario is the paper's (configs/default.yaml); only the learner is rescaled for many parallel
+# environments and a short wall-clock budget, and a collision is priced in (reward.collision_penalty).
+seed: 0
+reward:
+  collision_penalty: 30.0
+agent:
+  hidden: [128, 128]
+  multi_pass: true
+train:
+  num_envs: 64
+  total_steps: 120000
+  chunk_steps: 500
+  batch_size: 256
+  buffer_size: 300000
+  learning_starts: 5000
+  updates_per_step: 1
+  gamma: 0.99
+  lr_actor: 0.0003
+  lr_q: 0.0005
+  grad_clip: 10.0
+  target_update: 1000
+  epsilon_start: 1.0
+  epsilon_end: 0.05
+  epsilon_decay: 0.9999
+  param_noise: 0.1
+  eval_every: 10000
+  eval_envs: 16
+  eval_steps: 1000
+  checkpoint_every: 10000

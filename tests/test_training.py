@@ -1,0 +1,328 @@
+"""Multi-agent Double P-DQN: losses against NumPy, the buffer, tracing, resume, sharding and a smoke run that learns."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from zmerge_jax.config import load_config
+from zmerge_jax.methods import ACCELERATE, GAP, KEEP, LEFT, RIGHT
+from zmerge_jax.training.buffer import Transition, buffer_add, buffer_init, buffer_sample
+from zmerge_jax.training.pdqn import PDQN
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = str(ROOT / "configs" / "smoke.yaml")
+D = 42
+
+
+# --------------------------------------------------------------------------------------------------
+# NumPy reference of the networks and losses
+# --------------------------------------------------------------------------------------------------
+def np_mlp(params, x):
+    layers = params["params"]["MLP_0"]
+    names = sorted(layers, key=lambda n: int(n.split("_")[1]))
+    for i, n in enumerate(names):
+        x = x @ np.asarray(layers[n]["kernel"]) + np.asarray(layers[n]["bias"])
+        if i < len(names) - 1:
+            x = np.maximum(x, 0.0)
+    return x
+
+
+def np_actor(params, obs):
+    return np.tanh(np_mlp(params, obs))
+
+
+def np_q(params, obs, x, multi_pass):
+    if not multi_pass:
+        return np_mlp(params, np.concatenate([obs, x], -1))
+    out = np.zeros((obs.shape[0], 5))
+    for k in range(5):
+        xk = np.zeros_like(x)
+        if k == ACCELERATE:
+            xk[:, 0] = x[:, 0]
+        if k == GAP:
+            xk[:, 1] = x[:, 1]
+        out[:, k] = np_mlp(params, np.concatenate([obs, xk], -1))[:, k]
+    return out
+
+
+def np_huber(e, delta):
+    a = np.abs(e)
+    return np.where(a <= delta, 0.5 * e ** 2, delta * (a - 0.5 * delta))
+
+
+def hand_batch(n=6, seed=3):
+    rng = np.random.default_rng(seed)
+    return Transition(obs=jnp.asarray(rng.normal(size=(n, D)), jnp.float32),
+                      kind=jnp.asarray([LEFT, RIGHT, ACCELERATE, GAP, KEEP, ACCELERATE][:n], jnp.int32),
+                      x=jnp.asarray(rng.uniform(-1, 1, size=(n, 2)), jnp.float32),
+                      reward=jnp.asarray(rng.normal(size=n), jnp.float32),
+                      next_obs=jnp.asarray(rng.normal(size=(n, D)), jnp.float32),
+                      terminal=jnp.asarray([False, True, False, False, True, False][:n]),
+                      vehicle_id=jnp.arange(n, dtype=jnp.int32), next_vehicle_id=jnp.arange(n, dtype=jnp.int32))
+
+
+def tiny_agent(method="zmerge", multi_pass=False):
+    cfg = load_config(None, [f"env.method={method}", "agent.hidden=[8, 8]", f"agent.multi_pass={str(multi_pass).lower()}",
+                             "train.gamma=0.9", "train.huber_delta=0.5"])
+    agent = PDQN.from_config(cfg, D)
+    learner = agent.init(jax.random.PRNGKey(0))
+    # distinct target nets, so that a target that used the wrong nets would show
+    other = agent.init(jax.random.PRNGKey(1))
+    return agent, learner.replace(actor_target=other.actor, q_target=other.q)
+
+
+@pytest.mark.parametrize("method,multi_pass", [("zmerge", False), ("zmerge", True), ("baseline1", False)])
+def test_double_target_and_losses_match_numpy(method, multi_pass):
+    agent, lrn = tiny_agent(method, multi_pass)
+    b = hand_batch()
+    mask = np.asarray(agent.action_mask)
+    obs, nobs = np.asarray(b.obs), np.asarray(b.next_obs)
+    # Double target: k* by the online nets, value by the target nets.
+    q_on = np_q(lrn.q, nobs, np_actor(lrn.actor, nobs), multi_pass)
+    k_star = np.argmax(np.where(mask, q_on, -np.inf), axis=1)
+    q_tg = np_q(lrn.q_target, nobs, np_actor(lrn.actor_target, nobs), multi_pass)
+    y_ref = np.asarray(b.reward) + 0.9 * (1 - np.asarray(b.terminal)) * q_tg[np.arange(6), k_star]
+    y = agent.target(lrn, b)
+    np.testing.assert_allclose(np.asarray(y), y_ref, rtol=1e-5, atol=1e-5)
+    # Not the plain (single) DQN target: the target nets' own argmax would give another value here.
+    k_single = np.argmax(np.where(mask, q_tg, -np.inf), axis=1)
+    assert (k_single != k_star).any(), "hand batch does not tell Double from single DQN; change the seed"
+    # Q loss: Huber of Q(s, x)_k - y.
+    q_taken = np_q(lrn.q, obs, np.asarray(b.x), multi_pass)[np.arange(6), np.asarray(b.kind)]
+    loss, _ = agent.q_loss(lrn.q, b, y)
+    np.testing.assert_allclose(float(loss), np.mean(np_huber(q_taken - y_ref, 0.5)), rtol=1e-5)
+    # Actor loss: -mean over the batch of the sum of the allowed Q(s, mu(s))_k.
+    q_mu = np_q(lrn.q, obs, np_actor(lrn.actor, obs), multi_pass)
+    a_loss = agent.actor_loss(lrn.actor, lrn.q, b.obs)
+    np.testing.assert_allclose(float(a_loss), -np.mean(np.sum(np.where(mask, q_mu, 0.0), 1)), rtol=1e-4, atol=1e-6)
+
+
+def test_multi_pass_q_value_of_an_action_ignores_the_other_parameter():
+    agent, lrn = tiny_agent(multi_pass=True)
+    obs = hand_batch().obs[:2]
+    x1 = jnp.array([[0.3, -0.8], [0.1, 0.2]])
+    x2 = x1.at[:, 1].set(jnp.array([0.9, -0.9]))  # only the gap parameter changes
+    q1, q2 = agent.q_net.apply(lrn.q, obs, x1), agent.q_net.apply(lrn.q, obs, x2)
+    np.testing.assert_allclose(q1[:, ACCELERATE], q2[:, ACCELERATE], rtol=1e-6)
+    np.testing.assert_allclose(q1[:, KEEP], q2[:, KEEP], rtol=1e-6)
+    assert not np.allclose(q1[:, GAP], q2[:, GAP])
+
+
+def test_update_moves_q_towards_the_target_and_syncs_targets():
+    agent, lrn = tiny_agent()
+    agent = agent.__class__(**{**agent.__dict__, "target_update": 3, "lr_q": 1e-2})
+    b = hand_batch()
+    update = jax.jit(agent.update)
+    losses = []
+    for i in range(3):
+        lrn, info = update(lrn, b)
+        losses.append(float(info["q_loss"]))
+        synced = all(np.array_equal(a, c) for a, c in zip(jax.tree.leaves(lrn.q), jax.tree.leaves(lrn.q_target)))
+        assert synced == (i == 2)
+    assert losses[-1] < losses[0]
+
+
+def test_greedy_and_exploring_actions_respect_the_method_mask():
+    agent, lrn = tiny_agent("baseline2")  # {gap, keep}
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(500, D)), jnp.float32)
+    kind, x, _ = agent.greedy(lrn.actor, lrn.q, obs)
+    assert set(np.unique(np.asarray(kind))) <= {GAP, KEEP}
+    kind_e, x_e = agent.explore(jax.random.PRNGKey(0), lrn.actor, lrn.q, obs, 1.0, 0.1)
+    assert set(np.unique(np.asarray(kind_e))) == {GAP, KEEP}
+    assert np.all(np.abs(np.asarray(x_e)) <= 1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Replay buffer
+# --------------------------------------------------------------------------------------------------
+def rows(ids):
+    n = len(ids)
+    f = jnp.asarray(ids, jnp.float32)
+    return Transition(obs=jnp.tile(f[:, None], (1, D)), kind=jnp.zeros(n, jnp.int32), x=jnp.zeros((n, 2)),
+                      reward=f, next_obs=jnp.tile(f[:, None], (1, D)), terminal=jnp.zeros(n, bool),
+                      vehicle_id=jnp.asarray(ids, jnp.int32), next_vehicle_id=jnp.asarray(ids, jnp.int32))
+
+
+def test_buffer_stores_only_valid_rows_in_order_and_wraps():
+    buf = buffer_init(5, D, 2)
+    buf = buffer_add(buf, rows([10, 11, 12, 13]), jnp.array([True, False, True, False]))
+    assert int(buf.size) == 2 and int(buf.ptr) == 2
+    np.testing.assert_array_equal(np.asarray(buf.data.vehicle_id[:2]), [10, 12])
+    buf = buffer_add(buf, rows([20, 21, 22, 23]), jnp.array([True, True, True, True]))
+    # 6 valid rows into 5 places: the oldest (10) is overwritten by the last (23)
+    assert int(buf.size) == 5 and int(buf.ptr) == 1
+    np.testing.assert_array_equal(np.asarray(buf.data.vehicle_id), [23, 12, 20, 21, 22])
+    np.testing.assert_array_equal(np.asarray(buf.data.reward), [23, 12, 20, 21, 22])  # fields stay together
+    sample = buffer_sample(buf, jax.random.PRNGKey(0), 64)
+    assert set(np.asarray(sample.vehicle_id)) <= {23, 12, 20, 21, 22}
+    with pytest.raises(ValueError, match="capacity"):
+        buffer_add(buf, rows(list(range(6))), jnp.ones(6, bool))
+
+
+@pytest.fixture(scope="module")
+def smoke_trainer():
+    from zmerge_jax.training.train import Trainer
+    cfg = load_config(SMOKE, ["train.num_envs=2", "train.chunk_steps=60", "train.learning_starts=50",
+                              "train.eval_envs=2", "train.eval_steps=50", "env.episode_steps=100"])
+    return Trainer(cfg)
+
+
+def test_buffer_holds_one_transition_per_agent_step_and_never_links_two_vehicles(smoke_trainer):
+    tr = smoke_trainer
+    ts = tr.init(jax.random.PRNGKey(0))
+    ts, m = tr.run_chunk(ts)  # 60 steps: includes an auto-reset at step 100? no: use a second chunk below
+    ts, m2 = tr.run_chunk(ts)  # steps 60..120 cross the truncation at 100
+    stored = int(ts.buffer.size)
+    agent_steps = int(np.sum(m["agent_steps"]) + np.sum(m2["agent_steps"]))
+    assert stored == agent_steps > 0 and int(np.sum(m["agents_dropped"]) + np.sum(m2["agents_dropped"])) == 0
+    data = jax.device_get(ts.buffer.data)
+    live = ~data.terminal[:stored]
+    assert live.any() and (~live).any()
+    np.testing.assert_array_equal(data.vehicle_id[:stored][live], data.next_vehicle_id[:stored][live])
+    # every stored row is a real observation (an agent's ego speed feature is set), no padding rows
+    assert np.all(np.abs(data.obs[:stored]).sum(1) > 0)
+
+
+def test_jitted_train_step_and_update_trace_once(smoke_trainer):
+    tr = smoke_trainer
+    traces = {"step": 0, "update": 0}
+
+    def step(ts):
+        traces["step"] += 1
+        return tr.train_step(ts)
+
+    def update(lrn, batch):
+        traces["update"] += 1
+        return tr.agent.update(lrn, batch)
+
+    step_j, update_j = jax.jit(step), jax.jit(update)
+    ts = tr.init(jax.random.PRNGKey(1))
+    for _ in range(3):
+        ts, _ = step_j(ts)
+    batch = buffer_sample(ts.buffer, jax.random.PRNGKey(2), tr.cfg.train.batch_size)
+    lrn = ts.learner
+    for _ in range(3):
+        lrn, _ = update_j(lrn, batch)
+    assert traces == {"step": 1, "update": 1}
+
+
+# --------------------------------------------------------------------------------------------------
+# Runs: smoke learning, resume, command line, checkpoints
+# --------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from zmerge_jax.training.loop import run_training
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    cfg = load_config(SMOKE)
+    summary = run_training(cfg, out, progress=False)
+    return cfg, out, summary
+
+
+def test_smoke_run_learns_beyond_the_random_policy(smoke_run):
+    from zmerge_jax.agents.reference import random_policy
+    from zmerge_jax.rollout import policy_rollout
+    from zmerge_jax.training.loop import flat_summary
+    from zmerge_jax.training.train import Trainer
+
+    cfg, out, summary = smoke_run
+    tr = Trainer(cfg)
+    t = cfg.train
+    series = jax.jit(lambda k: policy_rollout(tr.env, random_policy(tr.env), tr.eval_params, t.eval_envs, t.eval_steps, k))(
+        jax.random.PRNGKey(t.eval_seed))
+    rand = flat_summary(jax.device_get(series), t.eval_envs, t.eval_steps, cfg.sim.step_length)
+    learned = summary["final_eval"]
+    assert learned["agent_steps"] > 1000
+    assert learned["reward_per_agent_step"] > rand["reward_per_agent_step"] + 0.15, (learned, rand)
+    for name in ("train.csv", "eval.csv", "reference.json", "summary.json", "learning_curve.png",
+                 "checkpoint.msgpack", "policy.msgpack", "config.yaml"):
+        assert (out / name).is_file(), name
+    assert any((out / "tb").iterdir())
+
+
+def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_path):
+    from zmerge_jax import config as config_mod
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.loop import run_training
+    from zmerge_jax.training.train import Trainer
+
+    cfg, _, _ = smoke_run
+    cfg = config_mod.replace(cfg, train=dict(total_steps=400, chunk_steps=100, checkpoint_every=200, eval_every=1000,
+                                             learning_starts=100))
+    out = tmp_path / "r"
+    run_training(config_mod.replace(cfg, train=dict(total_steps=200)), out, progress=False)
+    with pytest.raises(checkpoint.CheckpointError, match="--resume"):
+        run_training(cfg, out, progress=False)
+    with pytest.raises(checkpoint.CheckpointError, match="another configuration"):
+        run_training(config_mod.replace(cfg, train=dict(lr_q=0.5)), out, resume=True, progress=False)
+    resumed = run_training(cfg, out, resume=True, progress=False)
+    assert resumed["step"] == 400
+    tr = Trainer(cfg)
+    _, restored = checkpoint.restore(out, jax.eval_shape(tr._init, jax.random.PRNGKey(cfg.seed)))
+    ts = tr.init(jax.random.PRNGKey(cfg.seed))
+    for _ in range(4):
+        ts, _ = tr.run_chunk(ts)
+    for a, b in zip(jax.tree.leaves(jax.device_get(ts.learner)), jax.tree.leaves(restored.learner)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rows = (out / "train.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 4  # header + one row per chunk, none repeated by the resume
+
+
+def test_checkpoint_errors_are_clear(smoke_run, tmp_path):
+    from zmerge_jax.training.checkpoint import CheckpointError, load_policy
+    _, out, _ = smoke_run
+    cfg, policy = load_policy(out, method="zmerge")
+    assert cfg.env.method == "zmerge" and callable(policy)
+    with pytest.raises(CheckpointError, match="not 'baseline1'"):
+        load_policy(out, method="baseline1")
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_policy(tmp_path / "missing.msgpack")
+    bad = tmp_path / "policy.msgpack"
+    bad.write_bytes((out / "policy.msgpack").read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_policy(bad)
+
+
+def test_cli_eval_prints_learned_beside_keep_and_rule(smoke_run, capsys):
+    from zmerge_jax.cli import main
+    _, out, _ = smoke_run
+    assert main(["eval", "--checkpoint", str(out), "--episodes", "2", "--steps", "100", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res["results"]) == {"learned", "keep", "rule"} and res["penetration_rate"] == 0.6
+    assert main(["eval", "--checkpoint", str(out / "nothing")]) == 2
+    assert "checkpoint error" in capsys.readouterr().err
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    from zmerge_jax.config import load_config
+    from zmerge_jax.training.train import Trainer
+    cfg = load_config(sys.argv[1], ["train.num_envs=2", "train.chunk_steps=40", "train.learning_starts=20",
+                                    "env.episode_steps=100"])
+    tr = Trainer(cfg)
+    ts = tr.init(jax.random.PRNGKey(0))
+    ts, m = tr.run_chunk(ts)
+    print(json.dumps(dict(devices=len(jax.devices()), sharded=tr.sharding is not None,
+                          loss=np.asarray(m["q_loss"]).tolist(), reward=float(np.sum(m["reward_sum"])))))
+""")
+
+
+def test_sharding_over_two_cpu_devices_gives_the_same_loss():
+    def run(devices):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
+        out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, SMOKE], capture_output=True, text=True, env=env,
+                             cwd=ROOT, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    one, two = run(1), run(2)
+    assert one["devices"] == 1 and two["devices"] == 2 and two["sharded"] and not one["sharded"]
+    assert np.isclose(one["reward"], two["reward"], rtol=1e-5)
+    np.testing.assert_allclose(one["loss"], two["loss"], rtol=1e-4, atol=1e-6)
+    assert max(one["loss"]) > 0

@@ -1,0 +1,286 @@
+"""The host side of training: chunks, progress bar, logs, evaluations, checkpoints, ``--resume``.
+
+``run_training(cfg, out)`` writes into ``out``:
+
+- ``config.yaml``: the run's configuration;
+- ``train.csv``: one row per chunk (losses, Q-values, epsilon, each reward term per agent-step, ramp success,
+  AV collisions, speed, buffer fill);
+- ``eval.csv``: one row per greedy evaluation on the evaluation roads (``train.eval_*``), and
+  ``reference.json``: the keep and rule policies on the same roads;
+- ``tb/``: the same scalars as TensorBoard event files;
+- ``checkpoint.msgpack`` / ``policy.msgpack`` every ``train.checkpoint_every`` steps, at the end, at the time
+  limit and on Ctrl-C (see ``checkpoint``); ``learning_curve.png`` and ``summary.json`` at the end.
+
+``resume=True`` continues from ``checkpoint.msgpack`` bit for bit (the PRNG key, buffer and environments are
+in it) and drops log rows written after that checkpoint.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import yaml
+
+from zmerge_jax.config import Config, to_dict
+from zmerge_jax.metrics import summarize, summarize_agents
+from zmerge_jax.training import checkpoint
+from zmerge_jax.training.checkpoint import CheckpointError
+from zmerge_jax.training.train import UPDATE_KEYS, Trainer
+
+HEADLINE = ("ramp_success_rate_pct", "average_speed_mps", "av_collision_rate_pct", "reward_per_agent_step")
+
+
+def flat_summary(series: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
+    """``summarize`` + ``summarize_agents`` as one flat dict of floats (reward terms as ``reward_<term>``)."""
+    s = summarize(series, num_envs, num_steps, step_length)
+    agents = summarize_agents(series)
+    terms = agents.pop("reward_terms_per_agent_step")
+    s.update(agents, **{f"reward_{k}": v for k, v in terms.items()})
+    return {k: float(v) for k, v in s.items()}
+
+
+def chunk_row(series: dict, cfg: Config) -> dict:
+    """One ``train.csv`` row from a chunk's per-step metrics."""
+    row = flat_summary(series, cfg.train.num_envs, len(series["epsilon"]), cfg.sim.step_length)
+    learning = np.asarray(series["learning"], bool)
+    for k in UPDATE_KEYS:
+        row[k] = float(np.mean(np.asarray(series[k])[learning])) if learning.any() else float("nan")
+    row.update(epsilon=float(series["epsilon"][-1]), buffer_size=float(series["buffer_size"][-1]),
+               transitions=float(np.sum(series["transitions"])), agents_dropped=float(np.sum(series["agents_dropped"])))
+    return row
+
+
+class CsvLog:
+    """Append-only CSV whose columns are fixed by the first row; ``truncate(step)`` drops later rows."""
+
+    def __init__(self, path: Path):
+        self.path, self.fields = path, None
+        if path.is_file():
+            with path.open() as f:
+                self.fields = next(csv.reader(f), None)
+
+    def truncate(self, step: int) -> None:
+        if not self.path.is_file():
+            return
+        with self.path.open() as f:
+            rows = list(csv.DictReader(f))
+        keep = [r for r in rows if float(r["step"]) <= step]
+        with self.path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields)
+            w.writeheader()
+            w.writerows(keep)
+
+    def write(self, row: dict) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row)
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+def read_csv(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _config_differences(a: dict, b: dict, prefix="") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        key = f"{prefix}{k}"
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_differences(va, vb, key + ".")
+        elif va != vb:
+            out.append(f"{key}: {va!r} in the checkpoint, {vb!r} now")
+    return out
+
+
+def evaluate_references(trainer: Trainer, key) -> dict:
+    """The keep and rule policies on the evaluation roads (the same key as every evaluation)."""
+    from zmerge_jax.agents.reference import POLICIES
+    from zmerge_jax.rollout import policy_rollout
+
+    t, out = trainer.cfg.train, {}
+    for name in ("keep", "rule"):
+        series = jax.jit(lambda k, p=POLICIES[name](trainer.env): policy_rollout(
+            trainer.env, p, trainer.eval_params, t.eval_envs, t.eval_steps, k))(key)
+        out[name] = flat_summary(jax.device_get(series), t.eval_envs, t.eval_steps, trainer.cfg.sim.step_length)
+    return out
+
+
+def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progress: bool = True,
+                 max_seconds: float | None = None, log=None) -> dict:
+    """Train ``cfg`` into ``out_dir``; returns the summary (also written to ``summary.json``)."""
+    from tqdm import tqdm
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = cfg.train
+    trainer = Trainer(cfg)
+    key = jax.random.PRNGKey(cfg.seed)
+    eval_key = jax.random.PRNGKey(t.eval_seed)
+    train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")
+
+    if resume:
+        template = jax.eval_shape(trainer._init, key)
+        meta, ts = checkpoint.restore(out, template, method=cfg.env.method)
+        stored = dict(meta["config"])
+        stored_train, now = dict(stored.get("train", {})), to_dict(cfg)
+        stored_train["total_steps"] = now["train"]["total_steps"]  # a resumed run may be extended
+        diff = _config_differences({**stored, "train": stored_train}, now)
+        if diff:
+            raise CheckpointError(f"{out} was trained with another configuration: " + "; ".join(diff[:5]))
+        ts = jax.device_put(ts)
+        train_log.truncate(int(ts.step))
+        eval_log.truncate(int(ts.step))
+        log(f"resumed {out} at step {int(ts.step)}")
+    else:
+        if (out / checkpoint.CHECKPOINT_FILE).exists():
+            raise CheckpointError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
+        for p in (out / "train.csv", out / "eval.csv"):
+            p.unlink(missing_ok=True)
+        train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")
+        ts = trainer.init(key)
+    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+    ref_path = out / "reference.json"
+    if ref_path.is_file():
+        references = json.loads(ref_path.read_text())
+    else:
+        log("evaluating the keep and rule policies on the evaluation roads ...")
+        references = evaluate_references(trainer, eval_key)
+        ref_path.write_text(json.dumps(references, indent=2))
+
+    try:
+        from tensorboardX import SummaryWriter
+        writer = SummaryWriter(str(out / "tb"), purge_step=int(ts.step) if resume else None)
+    except ImportError:  # logs still go to CSV
+        writer = None
+        log("tensorboardX is not installed: TensorBoard logs are off (CSV logs are written)")
+
+    def scalars(prefix, row, step):
+        if writer is not None:
+            for k, v in row.items():
+                if k != "step" and np.isfinite(v):
+                    writer.add_scalar(f"{prefix}/{k}", v, step)
+
+    def evaluate(step, wall):
+        series = jax.device_get(trainer.evaluate(ts.learner, eval_key))
+        row = dict(step=step, wall_s=wall, **flat_summary(series, t.eval_envs, t.eval_steps, cfg.sim.step_length))
+        eval_log.write(row)
+        scalars("eval", row, step)
+        return row
+
+    step = int(ts.step)
+    wall0 = time.perf_counter() - (read_csv(out / "train.csv")[-1]["wall_s"] if resume and read_csv(out / "train.csv") else 0.0)
+    last_eval = None
+    bar = tqdm(total=t.total_steps, initial=step, unit="step", disable=not progress, file=sys.stderr,
+               desc=f"train {cfg.env.method} x{t.num_envs} envs")
+    stopped_by = "total_steps"
+    try:
+        while step < t.total_steps:
+            new_ts, series = trainer.run_chunk(ts)
+            series = jax.device_get(series)
+            ts = new_ts
+            prev, step = step, int(ts.step)
+            wall = time.perf_counter() - wall0
+            row = dict(step=step, wall_s=wall, **chunk_row(series, cfg))
+            train_log.write(row)
+            scalars("train", row, step)
+            bar.update(step - prev)
+            bar.set_postfix(eps=f"{row['epsilon']:.2f}", q_loss=f"{row['q_loss']:.3f}",
+                            success=f"{row['ramp_success_rate_pct']:.0f}%", reward=f"{row['reward_per_agent_step']:.3f}")
+            done = step >= t.total_steps
+            timed_out = max_seconds is not None and wall >= max_seconds
+            if done or timed_out or step // t.eval_every > prev // t.eval_every:
+                last_eval = evaluate(step, wall)
+            if done or timed_out or step // t.checkpoint_every > prev // t.checkpoint_every:
+                checkpoint.save(out, cfg, ts)
+            if timed_out and not done:
+                stopped_by = "time limit"
+                break
+    except KeyboardInterrupt:
+        stopped_by = "interrupted"
+        checkpoint.save(out, cfg, ts)
+        log(f"\ninterrupted: checkpoint at step {int(ts.step)} in {out}; continue with --resume")
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+
+    if last_eval is None:
+        last_eval = evaluate(int(ts.step), time.perf_counter() - wall0)
+    summary = dict(run=str(out), method=cfg.env.method, step=int(ts.step), total_steps=t.total_steps,
+                   stopped_by=stopped_by, wall_s=time.perf_counter() - wall0, final_eval=last_eval,
+                   references=references, beats_rule=beats(last_eval, references["rule"]))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    try:
+        plot_learning_curves(out)
+    except Exception as err:  # a figure must never lose a finished run
+        log(f"could not draw the learning curve: {err}")
+    return summary
+
+
+def beats(policy: dict, rule: dict) -> bool:
+    """The issue's yardstick: higher ramp success and higher average speed, AV collision rate no higher."""
+    def num(d, k):
+        v = d.get(k, float("nan"))
+        return 0.0 if k == "av_collision_rate_pct" and not math.isfinite(v) else v
+    return bool(num(policy, "ramp_success_rate_pct") > num(rule, "ramp_success_rate_pct")
+                and num(policy, "average_speed_mps") > num(rule, "average_speed_mps")
+                and num(policy, "av_collision_rate_pct") <= num(rule, "av_collision_rate_pct"))
+
+
+def plot_learning_curves(run_dir: str | Path) -> Path:
+    """``learning_curve.png``: the evaluation's headline metrics over steps, with keep and rule as lines."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    evals, train_rows = read_csv(run_dir / "eval.csv"), read_csv(run_dir / "train.csv")
+    refs = json.loads((run_dir / "reference.json").read_text()) if (run_dir / "reference.json").is_file() else {}
+    titles = {"ramp_success_rate_pct": "ramp success rate, %", "average_speed_mps": "average speed, m/s",
+              "av_collision_rate_pct": "AV collision rate, %", "reward_per_agent_step": "reward per agent-step"}
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7))
+    for ax, k in zip(axes.flat, HEADLINE):
+        if evals:
+            ax.plot([r["step"] for r in evals], [r[k] for r in evals], "o-", label="greedy (eval)")
+        for name, style in (("rule", "--"), ("keep", ":")):
+            if name in refs and math.isfinite(refs[name].get(k, float("nan"))):
+                ax.axhline(refs[name][k], ls=style, color="k" if name == "rule" else "grey", label=name)
+        ax.set_title(titles[k])
+        ax.set_xlabel("step")
+        ax.legend(fontsize=8)
+    ax = axes.flat[4]
+    if train_rows:
+        steps = [r["step"] for r in train_rows]
+        ax.plot(steps, [r["q_loss"] for r in train_rows], label="Q loss")
+        ax.set_yscale("log")
+        ax.set_title("Q loss (training)")
+        ax.set_xlabel("step")
+        ax2 = axes.flat[5]
+        ax2.plot(steps, [r["reward_per_agent_step"] for r in train_rows], label="reward / agent-step")
+        ax2.plot(steps, [r["epsilon"] for r in train_rows], label="epsilon")
+        ax2.set_title("training (exploring)")
+        ax2.set_xlabel("step")
+        ax2.legend(fontsize=8)
+    if evals:
+        fig.suptitle(f"{run_dir.name}: {evals[-1]['wall_s'] / 60:.1f} min wall-clock to step {evals[-1]['step']:.0f}")
+    fig.tight_layout()
+    path = run_dir / "learning_curve.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

@@ -74,6 +74,7 @@ agent:
   gap_min: 5.0
   gap_max: 20.0
   multi_pass: false
+  shield: false              # safety shield on lane changes and accelerations (actions.py); off = the paper's profiler
 train:
   num_envs: 1   # parallel training environments
   total_steps: 1000000   # vectorised environment steps of the whole run

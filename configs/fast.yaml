@@ -6,13 +6,15 @@ reward:
   collision_penalty: 30.0
 agent:
   hidden: [128, 128]
-  multi_pass: true
+  multi_pass: false
+  shield: true
 train:
-  num_envs: 64
-  total_steps: 120000
+  num_envs: 32
+  max_agent_share: 0.12
+  total_steps: 45000
   chunk_steps: 500
   batch_size: 256
-  buffer_size: 300000
+  buffer_size: 400000
   learning_starts: 5000
   updates_per_step: 1
   gamma: 0.99
@@ -22,7 +24,7 @@ train:
   target_update: 1000
   epsilon_start: 1.0
   epsilon_end: 0.05
-  epsilon_decay: 0.9999
+  epsilon_decay: 0.99993
   param_noise: 0.1
   eval_every: 10000
   eval_envs: 16

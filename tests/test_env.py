@@ -88,7 +88,7 @@ def counts(info):
 
 
 def no_invalid():
-    return dict(not_allowed=0, no_lane=0, onto_accel_lane=0, occupied=0)
+    return dict(not_allowed=0, no_lane=0, onto_accel_lane=0, occupied=0, unsafe=0)
 
 
 def idm_free(v):
@@ -148,7 +148,7 @@ def test_profiler_counts_several_reasons_in_one_step_and_valid_left_is_carried_o
     state = zm.build(x, [20.0] * 7, lane, is_av)
     action = act({0: (LEFT,), 1: (LEFT,), 2: (RIGHT,), 3: (RIGHT,), 4: (LEFT,), 5: (LEFT,)})
     _, new, reward, done, info = zm.run(state, action)
-    assert counts(info) == dict(not_allowed=0, no_lane=3, onto_accel_lane=1, occupied=1)
+    assert counts(info) == dict(not_allowed=0, no_lane=3, onto_accel_lane=1, occupied=1, unsafe=0)
     np.testing.assert_array_equal(np.asarray(info["checked_kind"])[:7], [KEEP] * 5 + [LEFT, -1])
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.lane)[:7], [2, 0, 0, 1, 1, 2, 2])
     np.testing.assert_array_equal(np.asarray(info["events"].lane_change)[:7], [0, 0, 0, 0, 0, 1, 0])
@@ -217,14 +217,14 @@ def test_not_allowed_under_baseline1(envs):
     b1 = envs("baseline1")
     state = b1.build([50.0, 30.0], [20.0, 20.0], [1, 2], [True, True])   # lane-2 AV behind: no left leader
     _, new, _, _, info = b1.run(state, act({0: (ACCELERATE, 2.0), 1: (GAP, 0.0, 15.0)}))
-    assert counts(info) == dict(not_allowed=2, no_lane=0, onto_accel_lane=0, occupied=0)
+    assert counts(info) == dict(not_allowed=2, no_lane=0, onto_accel_lane=0, occupied=0, unsafe=0)
     np.testing.assert_array_equal(np.asarray(info["checked_kind"])[:2], [KEEP, KEEP])
     # Both drive by IDM and keep the default minGap.
     np.testing.assert_allclose(np.asarray(new.sim.vehicles.v)[:2], [idm_free(20.0)] * 2, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.min_gap)[:2], [2.5, 2.5])
     # Left is allowed under baseline1 (lane 2 -> 3 is no_lane, not not_allowed).
     _, new, _, _, info = b1.run(state, act({0: (LEFT,), 1: (LEFT,)}))
-    assert counts(info) == dict(not_allowed=0, no_lane=1, onto_accel_lane=0, occupied=0)
+    assert counts(info) == dict(not_allowed=0, no_lane=1, onto_accel_lane=0, occupied=0, unsafe=0)
     assert int(new.sim.vehicles.lane[0]) == 2
 
 
@@ -469,7 +469,7 @@ def test_baseline2_lane_changes_by_hv_model_only(envs):
     np.testing.assert_array_equal(np.asarray(b2.env.action_mask(state))[0], [False, False, False, True, True])
     action = act({0: (KEEP,), 1: (LEFT,), 2: (GAP, 0.0, 12.0)})
     _, new, _, _, info = b2.run(state, action)
-    assert counts(info) == dict(not_allowed=1, no_lane=0, onto_accel_lane=0, occupied=0)
+    assert counts(info) == dict(not_allowed=1, no_lane=0, onto_accel_lane=0, occupied=0, unsafe=0)
     np.testing.assert_array_equal(np.asarray(info["checked_kind"])[:3], [KEEP, KEEP, GAP])
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.lane)[:3], [1, 1, 2])
     assert bool(info["events"].merged[0])
@@ -496,7 +496,7 @@ def test_baseline3_agents_only_in_merging_zone_without_rsu(envs, zm):
     np.testing.assert_array_equal(np.asarray(b3.env.action_mask(state))[3], [True, True, False, True, True])
     # 0 (no agent) asks left: ignored, drives as an HV; 3 (agent on the acceleration lane) merges by action.
     obs, new, reward, done, info = b3.run(state, act({0: (LEFT,), 3: (LEFT,), 2: (ACCELERATE, 2.0)}))
-    assert counts(info) == dict(not_allowed=1, no_lane=0, onto_accel_lane=0, occupied=0)
+    assert counts(info) == dict(not_allowed=1, no_lane=0, onto_accel_lane=0, occupied=0, unsafe=0)
     np.testing.assert_array_equal(np.asarray(info["checked_kind"])[:4], [-1, -1, KEEP, LEFT])
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.lane)[[0, 3]], [1, 1])
     np.testing.assert_array_equal(np.asarray(reward)[[0, 1, 5, 6]], 0.0)

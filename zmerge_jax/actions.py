@@ -14,6 +14,14 @@ The profiler replaces an invalid action by keep and says why (``PROFILER_REASONS
 allow it; there is no lane on that side at the vehicle's position (including the ramp before the merging
 point); a mainline vehicle would move onto the acceleration lane; the target spot is occupied (the
 vehicle would overlap the target-lane leader or follower).
+
+The optional safety shield (``agent.shield``, off by default as in the paper) keeps the agents
+collision-free under emergency braking, without forbidding tight merges that LC2013 would refuse:
+- a lane change is invalid (``unsafe``) unless the new leader could brake at ``driver.emergency_decel``
+  without the agent hitting it, and likewise the agent ahead of the new follower
+  (``emergency_gap``: v_f dt + (v_f^2 - v_l^2) / (2 b_e), at least 0);
+- accelerate(a) is capped at the speed from which the agent can still stop behind its own-lane leader
+  (and, on lane 0, before the dead end) at ``emergency_decel`` (``emergency_safe_speed``, Krauss's v_safe).
 """
 from __future__ import annotations
 
@@ -27,7 +35,7 @@ from zmerge_jax.methods import ACCELERATE, GAP, KEEP, LEFT, RIGHT, MethodSpec
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
 
-PROFILER_REASONS = ("not_allowed", "no_lane", "onto_accel_lane", "occupied")
+PROFILER_REASONS = ("not_allowed", "no_lane", "onto_accel_lane", "occupied", "unsafe")
 
 
 class HybridAction(NamedTuple):
@@ -41,13 +49,27 @@ class AgentLimits(NamedTuple):
     accel_max: float
     gap_min: float
     gap_max: float
+    shield: bool = False  # the safety shield (module docstring)
+
+
+def emergency_gap(v_follower, v_leader, b_emergency, dt):
+    """Bumper gap (m) the follower needs so that both braking at ``b_emergency`` never touch."""
+    return jnp.maximum(v_follower * dt + (jnp.square(v_follower) - jnp.square(v_leader)) / (2.0 * b_emergency), 0.0)
+
+
+def emergency_safe_speed(gap, v_leader, b_emergency, dt):
+    """The highest next speed from which one can still stop ``gap`` metres behind a leader braking at
+    ``b_emergency`` (Krauss's v_safe with reaction time dt)."""
+    bt = b_emergency * dt
+    return jnp.maximum(-bt + jnp.sqrt(jnp.maximum(bt * bt + jnp.square(v_leader) + 2.0 * b_emergency * gap, 0.0)), 0.0)
 
 
 def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys, action: HybridAction,
-            agents, spec: MethodSpec, neighbours=None):
+            agents, spec: MethodSpec, neighbours=None, shield: bool = False):
     """Return (checked kind (N,), reason counts dict of int32 scalars); invalid actions become KEEP.
 
     ``neighbours`` may pass ``v2x.neighbour_slots`` of this state (the observation's) to skip a search.
+    ``shield`` (static) adds the ``unsafe`` test of the safety shield.
     """
     road, d = params.road, params.driver
     slots = jnp.arange(veh.x.shape[-1], dtype=jnp.int32)
@@ -74,19 +96,38 @@ def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     bad_lane = agents & allowed & wants_lc & ~exists
     bad_accel_lane = agents & allowed & onto_accel
     bad_occupied = agents & allowed & wants_lc & exists & ~onto_accel & occupied
-    invalid = bad_allowed | bad_lane | bad_accel_lane | bad_occupied
+    bad_unsafe = jnp.zeros_like(bad_occupied)
+    if shield:
+        b, dt = d.emergency_decel, params.sim.step_length
+        lead_v, foll_v = veh.v[jnp.maximum(lead.slot, 0)], veh.v[jnp.maximum(foll.slot, 0)]
+        lead_ok = ~lead.exists | (lead_back - veh.x >= emergency_gap(veh.v, lead_v, b, dt))
+        foll_ok = ~foll.exists | (veh.x - d.length - foll_front >= emergency_gap(foll_v, veh.v, b, dt))
+        bad_unsafe = agents & allowed & wants_lc & exists & ~onto_accel & ~occupied & ~(lead_ok & foll_ok)
+    invalid = bad_allowed | bad_lane | bad_accel_lane | bad_occupied | bad_unsafe
     counts = dict(not_allowed=jnp.sum(bad_allowed), no_lane=jnp.sum(bad_lane),
-                  onto_accel_lane=jnp.sum(bad_accel_lane), occupied=jnp.sum(bad_occupied))
+                  onto_accel_lane=jnp.sum(bad_accel_lane), occupied=jnp.sum(bad_occupied),
+                  unsafe=jnp.sum(bad_unsafe))
     return jnp.where(invalid, KEEP, kind), counts
 
 
 def decode(params: SimParams, veh: VehicleState, kind, action: HybridAction, agents, spec: MethodSpec,
-           limits: AgentLimits):
-    """Checked actions -> (VehicleControl, new per-vehicle min_gap)."""
+           limits: AgentLimits, leader=None):
+    """Checked actions -> (VehicleControl, new per-vehicle min_gap).
+
+    With ``limits.shield`` the own-lane ``leader`` (a ``Neighbour`` of (N,)) caps accelerate's speed.
+    """
     dt = params.sim.step_length
     accel = jnp.clip(action.accel, limits.accel_min, limits.accel_max)
     gap = jnp.clip(action.gap, limits.gap_min, limits.gap_max)
     speed = jnp.clip(veh.v + accel * dt, 0.0, params.road.speed_limit)
+    if limits.shield:
+        d, road = params.driver, params.road
+        li = jnp.maximum(leader.slot, 0)
+        lead_gap = veh.x[li] - d.length - veh.x
+        cap = jnp.where(leader.exists, emergency_safe_speed(lead_gap, veh.v[li], d.emergency_decel, dt), jnp.inf)
+        end_cap = emergency_safe_speed(road.accel_lane_end - veh.x, 0.0, d.emergency_decel, dt)
+        cap = jnp.where(veh.lane == 0, jnp.minimum(cap, end_cap), cap)
+        speed = jnp.minimum(speed, cap)
     lane_change = jnp.where(kind == LEFT, 1, jnp.where(kind == RIGHT, -1, 0)).astype(jnp.int32)
     control = VehicleControl(
         speed=speed,

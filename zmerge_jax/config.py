@@ -176,6 +176,8 @@ class AgentConfig:
     gap_min: float = _f(5.0, 0.0, 100.0)
     gap_max: float = _f(20.0, 0.0, 100.0)
     multi_pass: bool = _f(False, doc="MP-DQN Q-network")
+    shield: bool = _f(False, doc="safety shield: lane changes and accelerations kept collision-free under "
+                                 "emergency braking (zmerge_jax/actions.py); off = the paper's profiler")
 
     def check(self, key: str) -> None:
         if not self.gap_min < self.gap_max:

@@ -56,7 +56,7 @@ class MergeEnv:
         sim, params = Simulator.from_config(cfg)
         a = cfg.agent
         env = cls(sim=sim, spec=method_spec(cfg.env.method),
-                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max),
+                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max, a.shield),
                   episode_steps=cfg.env.episode_steps, rsu_period_steps=cfg.v2x.rsu_period_steps,
                   latency_steps=cfg.v2x.latency_steps, lossy_v2x=cfg.v2x.packet_loss > 0)
         return env, make_params(cfg)
@@ -113,8 +113,8 @@ class MergeEnv:
         veh = sim_state.vehicles
 
         kind, invalid = profile(params, layout, veh, sim_state.sorted_keys, action, agents, self.spec,
-                                state.neighbours)
-        control, min_gap = decode(params, veh, kind, action, agents, self.spec, self.limits)
+                                state.neighbours, self.limits.shield)
+        control, min_gap = decode(params, veh, kind, action, agents, self.spec, self.limits, state.neighbours[0])
         sim_state = sim_state.replace(vehicles=veh.replace(min_gap=min_gap))
         new_sim, events = self.sim.step(key_sim, sim_state, params, control)
 

@@ -1,0 +1,119 @@
+"""Training throughput: agent transitions/s, gradient steps/s and the share of the matrix-multiply rate.
+
+For each configuration (default: the paper's and the fast one), in one process:
+
+- *training*: ``Trainer.run_chunk`` (environments, exploring policy, buffer, gradient steps) after a warm-up
+  that fills the buffer past ``learning_starts``: agent transitions stored per second and environment
+  steps per second;
+- *gradient steps alone*: ``PDQN.update`` in a ``lax.scan`` on batches from that buffer: gradient steps/s
+  and their FLOP rate (dense-layer multiply-adds of all forward and backward passes, counted from the
+  layer sizes);
+- *reference*: a jitted float32 matrix product (``--matmul`` square) in the same process: the machine's
+  matrix-multiply rate; the ratio is the achieved share.
+
+    python benchmarks/train_throughput.py [--configs configs/paper.yaml configs/fast.yaml] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _devices  # noqa: E402,F401  (--host-devices, before JAX starts)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from sim_throughput import machine, time_call  # noqa: E402
+from zmerge_jax.config import load_config  # noqa: E402
+from zmerge_jax.methods import NUM_ACTIONS  # noqa: E402
+from zmerge_jax.training.buffer import buffer_sample  # noqa: E402
+from zmerge_jax.training.networks import NUM_PARAMS  # noqa: E402
+from zmerge_jax.training.train import Trainer  # noqa: E402
+from zmerge_jax.v2x import OBS_DIM  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def mlp_flops(sizes) -> int:
+    """Multiply-adds x 2 of one forward pass of one row through dense layers ``sizes[0] -> ... -> sizes[-1]``."""
+    return 2 * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def update_flops(hidden, batch: int, multi_pass: bool) -> int:
+    """FLOPs of one ``PDQN.update``: the target (actor + Q online, actor + Q target), the Q loss (forward and
+    backward, ~3 forwards) and the actor loss (actor and Q forward and backward, ~3 forwards each)."""
+    actor = mlp_flops([OBS_DIM, *hidden, NUM_PARAMS])
+    q = mlp_flops([OBS_DIM + NUM_PARAMS, *hidden, NUM_ACTIONS]) * (NUM_ACTIONS if multi_pass else 1)
+    return batch * (2 * (actor + q) + 3 * q + 3 * (actor + q))
+
+
+def matmul_rate(n: int, repeat: int) -> float:
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    dt, _ = time_call(f, a, repeat=repeat)
+    return 2.0 * n ** 3 / dt
+
+
+def bench_config(path: str, overrides: list[str], warm_chunks: int, update_steps: int, repeat: int) -> dict:
+    cfg = load_config(path, overrides)
+    t = cfg.train
+    trainer = Trainer(cfg)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    while int(ts.buffer.size) < t.learning_starts or warm_chunks > 0:  # fill the buffer, compile
+        ts, _ = trainer.run_chunk(ts)
+        warm_chunks -= 1
+    dt_chunk, (_, series) = time_call(trainer.run_chunk, ts, repeat=repeat)
+    transitions = float(np.sum(series["transitions"]))
+
+    def updates(learner, key):
+        def one(lrn, k):
+            return trainer.agent.update(lrn, buffer_sample(ts.buffer, k, t.batch_size))
+        return jax.lax.scan(one, learner, jax.random.split(key, update_steps))
+
+    dt_upd, _ = time_call(jax.jit(updates), ts.learner, jax.random.PRNGKey(3), repeat=repeat)
+    flops = update_flops(cfg.agent.hidden, t.batch_size, cfg.agent.multi_pass)
+    return dict(config=path, overrides=overrides, num_envs=t.num_envs, hidden=list(cfg.agent.hidden),
+                multi_pass=cfg.agent.multi_pass, batch=t.batch_size, updates_per_step=t.updates_per_step,
+                chunk_steps=t.chunk_steps, transitions_per_s=transitions / dt_chunk,
+                env_steps_per_s=t.chunk_steps / dt_chunk, train_gradient_steps_per_s=t.chunk_steps * t.updates_per_step / dt_chunk,
+                gradient_steps_per_s=update_steps / dt_upd, update_gflop=flops / 1e9,
+                update_gflops_per_s=flops * update_steps / dt_upd / 1e9)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--configs", nargs="+", default=[str(ROOT / "configs" / "paper.yaml"),
+                                                           str(ROOT / "configs" / "fast.yaml")])
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--warm-chunks", type=int, default=1)
+    parser.add_argument("--update-steps", type=int, default=200)
+    parser.add_argument("--matmul", type=int, default=1024)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--host-devices", type=int, default=1)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    rate = matmul_rate(args.matmul, args.repeat)
+    rows = []
+    for path in args.configs:
+        row = bench_config(path, args.overrides, args.warm_chunks, args.update_steps, args.repeat)
+        row["matmul_gflops_per_s"] = rate / 1e9
+        row["matmul_share"] = row["update_gflops_per_s"] * 1e9 / rate
+        rows.append(row)
+        if not args.json:
+            print(f"{Path(path).name}: {row['transitions_per_s']:,.0f} agent transitions/s "
+                  f"({row['env_steps_per_s']:.0f} env steps/s x {row['num_envs']} envs, "
+                  f"{row['train_gradient_steps_per_s']:.0f} gradient steps/s in training); "
+                  f"gradient steps alone {row['gradient_steps_per_s']:.0f}/s = {row['update_gflops_per_s']:.1f} GFLOP/s "
+                  f"= {100 * row['matmul_share']:.1f} % of the {rate / 1e9:.1f} GFLOP/s matmul rate")
+    if args.json:
+        print(json.dumps(dict(machine=machine(), devices=len(jax.devices()), rows=rows), indent=2))
+
+
+if __name__ == "__main__":
+    main()

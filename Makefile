@@ -5,6 +5,8 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 DEMO_ENVS  ?= 256
 DEMO_STEPS ?= 3000
+DEMO_MINUTES ?= 10
+DEMO_RUN   ?= results/demo-run
 
 .PHONY: install test demo bench lint clean
 
@@ -21,8 +23,13 @@ install: $(STAMP)
 test: install
 	$(PY) -m pytest -q -n 2 tests
 
+# The fast simulator on the paper's scenario, then zmerge trained for DEMO_MINUTES (configs/fast.yaml; an
+# interrupted demo resumes its run) and scored beside the keep and rule policies.
 demo: install
 	$(VENV)/bin/zmerge simulate --config configs/default.yaml --envs $(DEMO_ENVS) --steps $(DEMO_STEPS) --plot results/demo
+	$(VENV)/bin/zmerge train --config configs/fast.yaml --out $(DEMO_RUN) --max-minutes $(DEMO_MINUTES) \
+		$(if $(wildcard $(DEMO_RUN)/checkpoint.msgpack),--resume)
+	$(VENV)/bin/zmerge eval --checkpoint $(DEMO_RUN)
 
 lint: install
 	$(VENV)/bin/ruff check --select F,E9 zmerge_jax tests benchmarks
@@ -30,6 +37,7 @@ lint: install
 bench: install
 	$(PY) benchmarks/sim_throughput.py
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/train_throughput.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

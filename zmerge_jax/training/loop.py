@@ -184,7 +184,8 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         return row
 
     step = int(ts.step)
-    wall0 = time.perf_counter() - (read_csv(out / "train.csv")[-1]["wall_s"] if resume and read_csv(out / "train.csv") else 0.0)
+    done_rows = read_csv(out / "train.csv") if resume else []
+    wall0 = time.perf_counter() - (done_rows[-1]["wall_s"] if done_rows else 0.0)  # wall-clock of the whole run
     last_eval = None
     bar = tqdm(total=t.total_steps, initial=step, unit="step", disable=not progress, file=sys.stderr,
                desc=f"train {cfg.env.method} x{t.num_envs} envs")

@@ -89,7 +89,6 @@ class Trainer:
         self.agent = PDQN.from_config(cfg, OBS_DIM)
         self.num_envs, self.num_slots = t.num_envs, self.env.num_agents
         self.capacity = min(self.num_envs * self.num_slots, math.ceil(t.max_agent_share * self.num_envs * self.num_slots))
-        self.eval_capacity = min(t.eval_envs * self.num_slots, math.ceil(t.max_agent_share * t.eval_envs * self.num_slots))
         self.sharding = env_sharding(self.num_envs)
         self.init = jax.jit(self._init)
         self.run_chunk = jax.jit(self._run_chunk)  # no donation: Ctrl-C can still save the last state

@@ -41,6 +41,13 @@ def test_round_trip():
     ("road.ramp_length=250", "zones do not fit the road: road.ramp_length (250.0)"),
     ("road.warmup_end=210", "road.warmup_end (210.0) must be < road.merge_start"),
     ("driver.tau=0", "driver.tau = 0.0 is out of range: allowed (0, 10]"),
+    ("train.num_envs=1000", "train.buffer_size (100000) must hold one step of every slot: at least "
+                            "train.num_envs x traffic.max_vehicles = 128000"),
+    ("train.eval_seed=0", "train.eval_seed must differ from seed (0)"),
+    ("train.epsilon_end=1.5", "train.epsilon_end = 1.5 is out of range: allowed [0, 1]"),
+    ("train.batch_size=200000", "train.batch_size (200000) must be <= train.buffer_size (100000)"),
+    ("agent.shield=1", "agent.shield must be true or false"),
+    ("reward.collision_penalty=-1", "reward.collision_penalty = -1.0 is out of range"),
 ])
 def test_bad_values_name_the_key_and_the_allowed_range(override, message):
     with pytest.raises(ConfigError) as err:

@@ -100,3 +100,8 @@ train:
   eval_seed: 1000003   # PRNG seed of the evaluation roads, never used in training
   eval_penetration_rate: 0.6   # penetration rate of the evaluation roads
   checkpoint_every: 10000   # steps between checkpoints
+randomize:
+  enabled: false   # draw the parameters below per training environment and episode
+  driver_params: [accel, decel, tau, min_gap, lc_assertive, speed_factor]   # driver.* parameters to randomise
+  driver_spread: 0.1   # relative half-width of the driver draws
+  demand_spread: 0.0   # relative half-width of the mainline and ramp flow draws

@@ -326,3 +326,24 @@ def test_sharding_over_two_cpu_devices_gives_the_same_loss():
     assert np.isclose(one["reward"], two["reward"], rtol=1e-5)
     np.testing.assert_allclose(one["loss"], two["loss"], rtol=1e-4, atol=1e-6)
     assert max(one["loss"]) > 0
+
+
+def test_domain_randomisation_draws_per_environment_and_redraws_at_episode_start():
+    from zmerge_jax.training.train import Trainer
+    cfg = load_config(SMOKE, ["train.num_envs=3", "train.chunk_steps=30", "env.episode_steps=20", "randomize.enabled=true",
+                              "randomize.driver_spread=0.2", "randomize.demand_spread=0.3", "train.learning_starts=10"])
+    tr = Trainer(cfg)
+    ts = tr.init(jax.random.PRNGKey(0))
+    tau0 = np.asarray(ts.env_params.driver.tau)
+    nominal = float(tr.params.driver.tau)
+    assert tau0.shape == (3,) and len(set(tau0.tolist())) == 3
+    assert np.all(np.abs(tau0 / nominal - 1) <= 0.2 + 1e-6)
+    flow = np.asarray(ts.env_params.traffic.mainline_flow) / float(tr.params.traffic.mainline_flow)
+    assert np.all(np.abs(flow - 1) <= 0.3 + 1e-6)
+    np.testing.assert_array_equal(np.asarray(ts.env_params.driver.length), float(tr.params.driver.length))  # not listed
+    ts, m = tr.run_chunk(ts)  # 30 steps: one truncation at step 20
+    tau1 = np.asarray(ts.env_params.driver.tau)
+    assert not np.allclose(tau0, tau1)
+    assert float(np.sum(m["agent_steps"])) > 0
+    with pytest.raises(Exception, match="cannot be randomised"):
+        load_config(SMOKE, ["randomize.driver_params=[wheels]"])

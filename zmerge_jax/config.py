@@ -231,6 +231,28 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class RandomizeConfig:
+    """Domain randomisation for training: each training environment draws its own parameters per episode.
+
+    Every parameter named in ``driver_params`` is multiplied by U(1 - driver_spread, 1 + driver_spread), the
+    two demand flows by U(1 - demand_spread, 1 + demand_spread); evaluation always uses the nominal values.
+    """
+
+    enabled: bool = _f(False, doc="draw the parameters below per training environment and episode")
+    driver_params: tuple = _f(("accel", "decel", "tau", "min_gap", "lc_assertive", "speed_factor"),
+                              doc="driver.* parameters to randomise")
+    driver_spread: float = _f(0.1, 0.0, 0.9, doc="relative half-width of the driver draws")
+    demand_spread: float = _f(0.0, 0.0, 0.9, doc="relative half-width of the mainline and ramp flow draws")
+
+    def check(self, key: str) -> None:
+        allowed = [f.name for f in dataclasses.fields(DriverConfig) if f.type in ("float", float)]
+        unknown = [p for p in self.driver_params if p not in allowed]
+        if unknown:
+            raise ConfigError(f"{key}.driver_params: {', '.join(map(repr, unknown))} cannot be randomised; "
+                              f"allowed: {', '.join(allowed)}")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; ``configs/default.yaml`` is the paper's scenario."""
 
@@ -245,6 +267,7 @@ class Config:
     reward: RewardConfig = field(default_factory=RewardConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    randomize: RandomizeConfig = field(default_factory=RandomizeConfig)
 
     def check(self, key: str) -> None:
         d = self.driver

@@ -44,6 +44,7 @@ class TrainState:
     obs: jax.Array       # (E, N, D)
     key: jax.Array
     step: jax.Array      # () int32 vectorised environment steps taken
+    env_params: SimParams | None = None  # per-environment parameters (leading E axis) under domain randomisation
 
 
 def epsilon_at(cfg: Config, step):
@@ -53,6 +54,17 @@ def epsilon_at(cfg: Config, step):
 
 def with_penetration_rate(params: SimParams, rate: float) -> SimParams:
     return params.replace(traffic=params.traffic.replace(penetration_rate=jnp.float32(rate)))
+
+
+def randomize_params(cfg: Config, base: SimParams, key) -> SimParams:
+    """One environment's parameters drawn around ``base`` (``cfg.randomize``)."""
+    r = cfg.randomize
+    k_driver, k_flow = jax.random.split(key)
+    u = jax.random.uniform(k_driver, (len(r.driver_params),), minval=1.0 - r.driver_spread, maxval=1.0 + r.driver_spread)
+    driver = base.driver.replace(**{name: getattr(base.driver, name) * u[i] for i, name in enumerate(r.driver_params)})
+    f = jax.random.uniform(k_flow, (2,), minval=1.0 - r.demand_spread, maxval=1.0 + r.demand_spread)
+    traffic = base.traffic.replace(mainline_flow=base.traffic.mainline_flow * f[0], ramp_flow=base.traffic.ramp_flow * f[1])
+    return base.replace(driver=driver, traffic=traffic)
 
 
 def pack_agents(agents, capacity: int):
@@ -103,21 +115,30 @@ class Trainer:
     def _reset_envs(self, key, num_envs: int, params: SimParams):
         return jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
 
+    def _draw_params(self, key):
+        """(E,)-batched parameters under domain randomisation, else None (the nominal ``self.params``)."""
+        if not self.cfg.randomize.enabled:
+            return None
+        keys = jax.random.split(key, self.num_envs)
+        return self._shard(jax.vmap(lambda k: randomize_params(self.cfg, self.params, k))(keys))
+
     def _init(self, key) -> TrainState:
         k_learner, k_env, k_run = jax.random.split(key, 3)
+        k_params = jax.random.fold_in(k_env, 1)  # (a derived key: the streams without randomisation stay as they were)
         obs, env_state = self._shard(self._reset_envs(k_env, self.num_envs, self.params))
         buffer = buffer_init(self.cfg.train.buffer_size, OBS_DIM, NUM_PARAMS)
         return TrainState(learner=self.agent.init(k_learner), buffer=buffer, env_state=env_state, obs=obs,
-                          key=k_run, step=jnp.zeros((), jnp.int32))
+                          key=k_run, step=jnp.zeros((), jnp.int32), env_params=self._draw_params(k_params))
 
-    def _env_step(self, key, env_state, obs, agent_fn, capacity, params):
+    def _env_step(self, key, env_state, obs, agent_fn, capacity, params, params_batched=False):
         """One step of all environments with ``agent_fn`` acting for the packed agents."""
         action, packed = act_packed(agent_fn, obs, env_state.agents, capacity, self.env.limits)
         keys = jax.random.split(key, obs.shape[0])
-        obs2, env_state2, reward, done, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
+        p_axis = 0 if params_batched else None
+        obs2, env_state2, reward, done, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, p_axis))(
             keys, env_state, action, params)
-        metrics = jax.vmap(lambda s, r, d, i: env_step_metrics(self.env, params, s, r, d, i))(
-            env_state, reward, done, info)
+        metrics = jax.vmap(lambda p, s, r, d, i: env_step_metrics(self.env, p, s, r, d, i), in_axes=(p_axis, 0, 0, 0, 0))(
+            params, env_state, reward, done, info)
         metrics = {k: jnp.sum(v) for k, v in metrics.items()}
         metrics["agents_dropped"] = jnp.sum(env_state.agents) - jnp.sum(packed[1])
         return obs2, env_state2, reward, done, info, packed, metrics
@@ -146,14 +167,17 @@ class Trainer:
         """One vectorised environment step, its transitions stored, then the gradient steps."""
         t = self.cfg.train
         key, k_act, k_env, k_upd = jax.random.split(ts.key, 4)
+        k_params = jax.random.fold_in(k_env, 1)
         eps = epsilon_at(self.cfg, ts.step)
         lrn = ts.learner
 
         def explore(obs_rows):
             return self.agent.explore(k_act, lrn.actor, lrn.q, obs_rows, eps, t.param_noise)
 
+        randomized = ts.env_params is not None
         obs2, env_state2, reward, done, info, packed, metrics = self._env_step(
-            k_env, ts.env_state, ts.obs, explore, self.capacity, self.params)
+            k_env, ts.env_state, ts.obs, explore, self.capacity, ts.env_params if randomized else self.params,
+            params_batched=randomized)
         rows, valid, obs_rows, kind_rows, x_rows = packed
         flat = lambda a: a.reshape((-1,) + a.shape[2:])[rows]  # noqa: E731  (E, N, ...) -> packed rows
         next_obs = jnp.where(info["truncated"][:, None, None], info["final_obs"], obs2)
@@ -164,8 +188,13 @@ class Trainer:
         learner, upd, ready = self._updates(lrn, buffer, k_upd)
         metrics.update(upd, epsilon=eps, buffer_size=buffer.size, learning=ready,
                        transitions=jnp.sum(valid))
+        env_params = ts.env_params
+        if randomized:  # a new draw for every environment that starts a new episode
+            fresh = self._draw_params(k_params)
+            env_params = jax.tree.map(lambda n, o: jnp.where(
+                info["truncated"].reshape(info["truncated"].shape + (1,) * (n.ndim - 1)), n, o), fresh, env_params)
         ts = TrainState(learner=learner, buffer=buffer, env_state=self._shard(env_state2), obs=self._shard(obs2),
-                        key=key, step=ts.step + 1)
+                        key=key, step=ts.step + 1, env_params=env_params)
         return ts, metrics
 
     def _run_chunk(self, ts: TrainState):

@@ -106,19 +106,26 @@ class MergeEnv:
                          episode_step=jnp.asarray(episode_step, jnp.int32), neighbours=neighbours)
         return self.observe(params, sim_state, channel, neighbours), state
 
-    def step(self, key: jax.Array, state: EnvState, action: HybridAction, params: SimParams):
-        key_sim, key_channel, key_reset = jax.random.split(key, 3)
-        sim_state, agents = state.sim, state.agents
-        layout = self.sim.layout
-        veh = sim_state.vehicles
+    def act(self, params: SimParams, state: EnvState, action: HybridAction):
+        """Profile and decode ``action`` on ``state``: (VehicleControl, new min_gap (N,), checked kind, invalid counts).
 
-        kind, invalid = profile(params, layout, veh, sim_state.sorted_keys, action, agents, self.spec,
+        The first half of ``step``; the SUMO twin calls it too and applies the control with libsumo.
+        """
+        veh = state.sim.vehicles
+        kind, invalid = profile(params, self.sim.layout, veh, state.sim.sorted_keys, action, state.agents, self.spec,
                                 state.neighbours)
-        control, min_gap = decode(params, veh, kind, action, agents, self.spec, self.limits)
-        sim_state = sim_state.replace(vehicles=veh.replace(min_gap=min_gap))
-        new_sim, events = self.sim.step(key_sim, sim_state, params, control)
+        control, min_gap = decode(params, veh, kind, action, state.agents, self.spec, self.limits)
+        return control, min_gap, kind, invalid
 
-        neighbours = neighbour_slots(layout, new_sim.vehicles, new_sim.sorted_keys)
+    def after_sim_step(self, key_channel: jax.Array, params: SimParams, state: EnvState, new_sim: SimState, events):
+        """Rewards, dones and the next observation once the simulator has moved from ``state.sim`` to ``new_sim``.
+
+        The second half of ``step`` (before truncation); the SUMO twin calls it on its SUMO snapshots, whose
+        slots must be those of ``state`` for the vehicles present in both. Returns
+        ``(obs, next_state, reward, done, reward_terms)``.
+        """
+        agents = state.agents
+        neighbours = neighbour_slots(self.sim.layout, new_sim.vehicles, new_sim.sorted_keys)
         reward, terms = self._reward(params, new_sim, events, neighbours[0], neighbours[1])
         reward = jnp.where(agents, reward, 0.0)
         terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
@@ -131,11 +138,21 @@ class MergeEnv:
         channel = state.channel.update(key_channel, params, rsu, new_sim.step, self.rsu_period_steps,
                                        events.inserted, self.lossy_v2x)
         obs = self.observe(params, new_sim, channel, neighbours)
-        episode_step = state.episode_step + 1
         next_state = EnvState(sim=new_sim, channel=channel, agents=self.agent_mask(params, new_veh),
-                              episode_step=episode_step, neighbours=neighbours)
+                              episode_step=state.episode_step + 1, neighbours=neighbours)
+        return obs, next_state, reward, done, terms
 
-        truncated = episode_step >= self.episode_steps
+    def step(self, key: jax.Array, state: EnvState, action: HybridAction, params: SimParams):
+        key_sim, key_channel, key_reset = jax.random.split(key, 3)
+        sim_state, agents = state.sim, state.agents
+        veh = sim_state.vehicles
+
+        control, min_gap, kind, invalid = self.act(params, state, action)
+        sim_state = sim_state.replace(vehicles=veh.replace(min_gap=min_gap))
+        new_sim, events = self.sim.step(key_sim, sim_state, params, control)
+        obs, next_state, reward, done, terms = self.after_sim_step(key_channel, params, state, new_sim, events)
+
+        truncated = next_state.episode_step >= self.episode_steps
         obs_reset, state_reset = self.reset(key_reset, params)
         next_state = jax.tree.map(lambda r, s: jax.lax.select(truncated, r, s), state_reset, next_state)
         obs_out = jax.lax.select(truncated, obs_reset, obs)

@@ -1,0 +1,276 @@
+"""The SUMO twin of ``MergeEnv``: SUMO moves the vehicles, zmerge_jax's own functions do everything else.
+
+    twin = SumoMergeEnv(cfg, duration=60.0)
+    obs, state = twin.reset(seed=1)
+    obs, state, reward, done, info = twin.step(key, action)   # action: HybridAction of (N,) arrays
+    twin.close()
+
+Each step:
+1. ``MergeEnv.act`` (the same profiler and decoding as the fast simulator) turns the agents' actions on
+   the current snapshot into a ``VehicleControl``, applied with libsumo: an agent AV runs at
+   ``speedMode`` 32 (``setSpeed`` applied exactly; ``setSpeed(-1)`` hands the speed back to IDM when it
+   does not accelerate), at ``laneChangeMode`` 0 where the method lets the agent change lanes
+   (``changeLaneRelative`` carried out without safety checks, and no lane changes of its own), and
+   ``setMinGap`` for the gap action. An AV that stops being an agent (baseline-3 outside the merging zone)
+   gets SUMO's default modes back.
+2. ``simulationStep()``: SUMO moves, changes lanes, detects collisions (``--collision.action remove
+   --collision.mingap-factor`` from the config) and inserts.
+3. SUMO's vehicles are read into the fixed-slot ``SimState`` (``Simulator.state_from_arrays`` plus an
+   ``active`` mask): a vehicle keeps its slot while on the road, a slot freed in a step is not reused in
+   that step (as in zmerge_jax), x = the edge's offset + the lane position of the front bumper,
+   acceleration = (v - v_prev) / dt, 0 in the insertion step. Departures, arrivals (exits), collisions,
+   merges, lane changes, the insertion backlog (SUMO's pending vehicles per lane) and new arrivals into it
+   (loaded vehicles per lane) become the step's ``StepEvents`` and ``Counters`` with the accounting of
+   ``Simulator.step`` (a ramp vehicle fails when it first stops on the acceleration lane or is removed
+   by a collision before or in its merge step; it succeeds when it reaches lane 1 without having stopped).
+4. ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
+   ``metrics.step_metrics`` (the same metric definitions) run on the snapshot.
+
+There is no truncation: an evaluation is one run of the scenario's duration. libsumo holds one SUMO per
+process; one ``SumoMergeEnv`` at a time in a process.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from zmerge_jax.actions import HybridAction
+from zmerge_jax.config import Config
+from zmerge_jax.dynamics.neighbours import sort_keys
+from zmerge_jax.env import EnvState, MergeEnv
+from zmerge_jax.metrics import step_metrics
+from zmerge_jax.types import Counters, SimParams, SimState, StepEvents
+
+from sumo_validate.network import AV_TYPE, Scenario, build_scenario
+from sumo_validate.settings import SumoSettings, import_sumo
+
+SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (SUMO_NOTES.md)
+SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default laneChangeMode
+RELEASE_SPEED = -1.0                 # setSpeed(-1): the car-following model drives again
+COUNTER_NAMES = tuple(f.name for f in dataclasses.fields(Counters))
+
+
+class TwinError(RuntimeError):
+    """The SUMO run left what the twin can represent (more vehicles than slots, an unknown lane)."""
+
+
+def flow_of(vehicle_id: str) -> str:
+    """SUMO names flow vehicles ``<flow id>.<n>``."""
+    return vehicle_id.rsplit(".", 1)[0]
+
+
+class SumoMergeEnv:
+    """``MergeEnv``'s API on SUMO (module docstring). ``scenario`` may pass an already built ``Scenario``."""
+
+    def __init__(self, cfg: Config, settings: SumoSettings = SumoSettings(), duration: float = 300.0,
+                 scenario: Scenario | None = None):
+        self.libsumo, _ = import_sumo()
+        self.cfg, self.settings = cfg, settings
+        self.env, self.params = MergeEnv.from_config(cfg)
+        self.sim = self.env.sim
+        self.num_slots, self.num_lanes = self.sim.num_slots, self.sim.num_lanes
+        self.dt = cfg.sim.step_length
+        self.scenario = scenario if scenario is not None else build_scenario(cfg, settings, duration)
+        self.num_steps = int(round(self.scenario.duration / self.dt))
+        self._build = jax.jit(self._build_state)
+        self._from_sim = jax.jit(self.env.state_from_sim)
+        self._act = jax.jit(self.env.act)
+        self._after = jax.jit(self._after_step)
+        self._running = False
+        self.state: EnvState | None = None
+
+    # ----------------------------------------------------------------------------------------------
+    def _build_state(self, params: SimParams, arrays: dict, backlog, step, next_id, counters: dict) -> SimState:
+        """A SimState holding ``arrays`` (N,) slot by slot, inactive where ``arrays['active']`` is False."""
+        base = self.sim.state_from_arrays(params, arrays["x"], arrays["v"], arrays["lane"], is_av=arrays["is_av"],
+                                          from_ramp=arrays["from_ramp"], min_gap=arrays["min_gap"],
+                                          accel=arrays["accel"])
+        active = arrays["active"]
+        veh = base.vehicles.replace(active=active, vehicle_id=jnp.where(active, arrays["vehicle_id"], -1),
+                                    stopped=arrays["stopped"], lane_changes=arrays["lane_changes"],
+                                    depart_step=arrays["depart_step"])
+        return base.replace(vehicles=veh, sorted_keys=sort_keys(self.sim.layout, active, veh.lane, veh.x),
+                            backlog=backlog, step=step, next_id=next_id,
+                            counters=Counters(**{k: jnp.asarray(v, jnp.int32) for k, v in counters.items()}))
+
+    def _after_step(self, key, params: SimParams, state: EnvState, new_sim: SimState, events: StepEvents):
+        obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
+        return obs, next_state, reward, done, terms, step_metrics(params, state.sim, new_sim, events, self.num_lanes)
+
+    def _sim_state(self) -> SimState:
+        return self._build(self.params, self._arrays, self._backlog, np.int32(self._step), np.int32(self._next_id),
+                           self._counters)
+
+    # ----------------------------------------------------------------------------------------------
+    def reset(self, seed: int = 0):
+        """Start SUMO on the scenario with ``seed``; returns ``(obs (N, 42), EnvState)`` of the empty road."""
+        self.close()
+        self.libsumo.start(self.scenario.sumo_args(seed))
+        self._running = True
+        n = self.num_slots
+        f32, i32 = np.zeros(n, np.float32), np.zeros(n, np.int32)
+        self._arrays = dict(active=np.zeros(n, bool), x=f32.copy(), v=f32.copy(), accel=f32.copy(), lane=i32.copy(),
+                            is_av=np.zeros(n, bool), from_ramp=np.zeros(n, bool),
+                            min_gap=np.full(n, self.cfg.driver.min_gap, np.float32), vehicle_id=i32 - 1,
+                            stopped=np.zeros(n, bool), lane_changes=i32.copy(), depart_step=i32.copy())
+        self._vid = [None] * n          # slot -> SUMO id
+        self._slot = {}                 # SUMO id -> slot
+        self._controlled = np.zeros(n, bool)  # modes set for an agent
+        self._speed_set = np.zeros(n, bool)   # a speed commanded in the last step
+        self._counters = {k: 0 for k in COUNTER_NAMES}
+        self._backlog = np.zeros(self.num_lanes, np.int32)
+        self._step, self._next_id, self.teleports = 0, 0, 0
+        obs, self.state = self._from_sim(self.params, self._sim_state())
+        return obs, self.state
+
+    def close(self) -> None:
+        if self._running:
+            self.libsumo.close()
+            self._running = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def vehicle_ids(self) -> list:
+        """SUMO id of each slot of the current state (None where empty)."""
+        return list(self._vid)
+
+    # ----------------------------------------------------------------------------------------------
+    def step(self, key: jax.Array, action: HybridAction):
+        """One SUMO step under ``action``; returns ``(obs, state, reward, done, info)`` like ``MergeEnv.step``.
+
+        ``info``: ``reward_terms``, ``invalid_actions``, ``checked_kind``, ``agents``, ``events``,
+        ``sim_state`` (the snapshot after the step), ``metrics`` (``step_metrics``), ``vehicle_ids`` (slot ->
+        SUMO id before the step).
+        """
+        if not self._running:
+            raise TwinError("call reset() before step()")
+        state = self.state
+        control, min_gap, kind, invalid = self._act(self.params, state, action)
+        self._apply(np.asarray(state.agents), jax.device_get(control), np.asarray(min_gap))
+        ids_before = list(self._vid)
+        self.libsumo.simulationStep()
+        events = self._read()
+        new_sim = self._sim_state()
+        obs, self.state, reward, done, terms, metrics = self._after(key, self.params, state, new_sim, events)
+        info = dict(reward_terms=terms, invalid_actions=invalid, checked_kind=jnp.where(state.agents, kind, -1),
+                    agents=state.agents, events=events, sim_state=new_sim, metrics=metrics, vehicle_ids=ids_before)
+        return obs, self.state, reward, done, info
+
+    def _apply(self, agents, control, min_gap) -> None:
+        """The decoded control of the agents, in libsumo (module docstring, step 1)."""
+        vehicle, s = self.libsumo.vehicle, self.settings
+        lateral = self.env.spec.lateral_by_agent
+        for slot in np.flatnonzero(agents | self._controlled):
+            vid = self._vid[slot]
+            if not agents[slot]:  # no longer an agent: SUMO drives it as an HV again
+                if self._speed_set[slot]:
+                    vehicle.setSpeed(vid, RELEASE_SPEED)
+                vehicle.setSpeedMode(vid, SUMO_DEFAULT_SPEED_MODE)
+                vehicle.setLaneChangeMode(vid, SUMO_DEFAULT_LANE_CHANGE_MODE)
+                self._controlled[slot] = self._speed_set[slot] = False
+                continue
+            if not self._controlled[slot]:
+                vehicle.setSpeedMode(vid, s.av_speed_mode)
+                if lateral:
+                    vehicle.setLaneChangeMode(vid, s.av_lane_change_mode)
+                self._controlled[slot] = True
+            if control.speed_mask[slot]:
+                vehicle.setSpeed(vid, float(control.speed[slot]))
+                self._speed_set[slot] = True
+            elif self._speed_set[slot]:
+                vehicle.setSpeed(vid, RELEASE_SPEED)
+                self._speed_set[slot] = False
+            if control.lane_change[slot] != 0:
+                # relative, so that a vehicle crossing onto the next edge in this step still changes as decided
+                vehicle.changeLaneRelative(vid, int(control.lane_change[slot]), self.dt)
+            if min_gap[slot] != self._arrays["min_gap"][slot]:
+                vehicle.setMinGap(vid, float(min_gap[slot]))
+                self._arrays["min_gap"][slot] = min_gap[slot]
+
+    def _count_per_lane(self, vehicle_ids) -> np.ndarray:
+        """(L,) flow vehicles per entry lane (vehicles added by hand, not from a flow, are not counted)."""
+        counts = np.zeros(self.num_lanes, np.int32)
+        for vid in vehicle_ids:
+            lane = self.scenario.flow_lanes.get(flow_of(vid))
+            if lane is not None:
+                counts[lane] += 1
+        return counts
+
+    def _read(self) -> StepEvents:
+        """SUMO after ``simulationStep`` -> slot arrays, counters and the step's events (module docstring, step 3)."""
+        ts, a, c = self.libsumo, self._arrays, self._counters
+        n, lane_map, m = self.num_slots, self.scenario.lane_map, self.cfg.metrics
+        road = self.cfg.road
+        prev_active, prev_lane, prev_v = a["active"].copy(), a["lane"].copy(), a["v"].copy()
+        collided_ids = set(ts.simulation.getCollidingVehiclesIDList())
+        gone_ids = set(ts.simulation.getArrivedIDList()) | collided_ids
+        self.teleports += len(ts.simulation.getStartingTeleportIDList())
+
+        exited = np.zeros(n, bool)
+        collided = np.zeros(n, bool)
+        for vid in gone_ids:
+            slot = self._slot.pop(vid, None)
+            if slot is None:
+                continue
+            collided[slot] = vid in collided_ids
+            exited[slot] = not collided[slot]
+            self._vid[slot] = None
+            self._controlled[slot] = self._speed_set[slot] = False
+        a["active"] &= ~(exited | collided)
+        free = ~prev_active  # a slot freed in this step is not reused before the next
+
+        inserted = np.zeros(n, bool)
+        for vid in ts.vehicle.getIDList():
+            lane_id = ts.vehicle.getLaneID(vid)
+            if lane_id not in lane_map:
+                raise TwinError(f"vehicle {vid} is on lane {lane_id!r}, which is not part of the scenario")
+            lane, offset = lane_map[lane_id]
+            slot = self._slot.get(vid)
+            if slot is None:
+                free_slots = np.flatnonzero(free & ~inserted)
+                if free_slots.size == 0:
+                    raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n}; raise it")
+                slot = int(free_slots[0])
+                self._slot[vid], self._vid[slot] = slot, vid
+                inserted[slot] = True
+                a["active"][slot], a["is_av"][slot], a["from_ramp"][slot] = True, ts.vehicle.getTypeID(vid) == AV_TYPE, lane == 0
+                a["min_gap"][slot], a["vehicle_id"][slot], a["depart_step"][slot] = self.cfg.driver.min_gap, self._next_id, self._step
+                a["stopped"][slot], a["lane_changes"][slot] = False, 0
+                self._next_id += 1
+            a["lane"][slot], a["x"][slot], a["v"][slot] = lane, offset + ts.vehicle.getLanePosition(vid), ts.vehicle.getSpeed(vid)
+
+        stayed = a["active"] & ~inserted
+        a["accel"] = np.where(stayed, (a["v"] - prev_v) / self.dt, 0.0).astype(np.float32)
+        lane_change = np.where(stayed, np.clip(a["lane"] - prev_lane, -1, 1), 0).astype(np.int32)
+        a["lane_changes"] += lane_change != 0
+        merged = stayed & (prev_lane == 0) & (a["lane"] == 1)
+        # Simulator.step's accounting; movement comes before lane changes, so "on the acceleration lane after
+        # moving" is the lane before the step.
+        was_stopped = a["stopped"].copy()
+        on_accel = stayed & (prev_lane == 0) & (a["x"] >= road.merge_start)
+        a["stopped"] = was_stopped | (on_accel & (a["v"] < m.stop_speed))
+        newly_stopped = a["stopped"] & ~was_stopped
+        merge_success = merged & ~a["stopped"]
+        ramp_pending = a["from_ramp"] & (prev_lane == 0)
+        ramp_failed = newly_stopped | (collided & ramp_pending & ~was_stopped)
+
+        arrivals = self._count_per_lane(ts.simulation.getLoadedIDList())
+        self._backlog = self._count_per_lane(ts.simulation.getPendingVehicles())
+
+        is_av = a["is_av"]
+        for name, count in dict(inserted=inserted, exited=exited, collided=collided, av_inserted=inserted & is_av,
+                                av_collided=collided & is_av, ramp_inserted=inserted & a["from_ramp"],
+                                ramp_merged=merged, ramp_success=merge_success, ramp_failed=ramp_failed,
+                                lane_changes=lane_change != 0).items():
+            c[name] += int(np.sum(count))
+        self._step += 1
+        return StepEvents(exited=exited, collided=collided, merged=merged, merge_success=merge_success,
+                          lane_change=lane_change, inserted=inserted, arrivals=arrivals)

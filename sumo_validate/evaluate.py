@@ -1,0 +1,290 @@
+"""Score a policy in SUMO: one closed-loop run per seed, seeds in parallel processes, results never lost.
+
+``run_seed`` drives one ``SumoMergeEnv`` for the scenario's duration with a policy
+``policy(key, obs, state, params) -> HybridAction`` (the reference policies of
+``zmerge_jax.agents.reference`` or a checkpoint's, through ``zmerge_jax.training.checkpoint.load_policy``)
+and returns the summary of ``zmerge_jax.metrics.summarize`` plus rewards, the profiler's replacements and
+latencies: *decision* = the policy's forward pass for all agents of the step (jitted, until its result is
+ready), *closed-loop step* = everything of one step (policy, profiler and decoding, libsumo control,
+``simulationStep``, reading SUMO back, reward, observation and metrics). The first step is left out of
+the latencies (it compiles).
+
+``run_seeds`` runs seeds in separate processes (``spawn``; libsumo is one SUMO per process), at most
+``workers`` at a time, or as Ray tasks (``backend="ray"``). Each finished seed writes
+``seed_<n>.json`` and ``seed_<n>_series.csv`` at once; ``results.json`` (per-seed summaries, mean and
+std over the finished seeds, failures) is rewritten whenever a seed finishes. A seed that raises or whose
+process dies is reported with its error; the others go on.
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import queue
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sumo_validate.settings import SumoSettings
+
+PROGRESS_EVERY = 100  # steps between progress messages of a worker
+POLL_S = 0.2          # s between looks at the workers
+MS = 1e3
+LATENCY_QUANTILES = (50, 90)
+
+
+class EvalError(RuntimeError):
+    """An evaluation that cannot start (bad checkpoint, missing trainer, bad arguments)."""
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """Everything a worker needs to rebuild the run (it is pickled to each process)."""
+
+    config: str | None = None           # YAML config of the scenario (reference policies)
+    overrides: tuple = ()               # section.key=value, applied last
+    policy: str | None = "rule"         # a reference policy, or None with a checkpoint
+    checkpoint: str | None = None       # a trainer's run directory or checkpoint file
+    duration: float = 300.0             # s per seed
+    settings: SumoSettings = field(default_factory=SumoSettings)
+
+
+def load_checkpoint_policy(path: str):
+    """``(Config, policy)`` from ``zmerge_jax.training.checkpoint.load_policy``, with clear errors."""
+    try:
+        from zmerge_jax.training.checkpoint import CheckpointError, load_policy
+    except ImportError as err:
+        raise EvalError("--checkpoint needs zmerge_jax.training.checkpoint.load_policy (the trainer), which this "
+                        f"installation does not have ({err}); score a reference policy with --policy instead") from None
+    p = Path(path)
+    if not p.exists():
+        raise EvalError(f"checkpoint not found: {p}")
+    try:
+        return load_policy(p)
+    except CheckpointError as err:
+        raise EvalError(f"cannot use checkpoint {p}: {err}") from None
+    except OSError as err:
+        raise EvalError(f"cannot read checkpoint {p}: {err}") from None
+
+
+def resolve(spec: EvalSpec):
+    """``(Config, policy)`` of ``spec``: the checkpoint's config (or ``spec.config``) with the overrides."""
+    from zmerge_jax.config import Config, apply_overrides, from_dict, load_config, to_dict
+
+    if spec.checkpoint:
+        cfg, policy = load_checkpoint_policy(spec.checkpoint)
+        return from_dict(Config, apply_overrides(to_dict(cfg), list(spec.overrides))), policy
+    from zmerge_jax.agents.reference import POLICIES
+    from zmerge_jax.env import MergeEnv
+
+    cfg = load_config(spec.config, list(spec.overrides))
+    if spec.policy not in POLICIES:
+        raise EvalError(f"unknown policy {spec.policy!r}; allowed: {', '.join(POLICIES)}")
+    return cfg, POLICIES[spec.policy](MergeEnv.from_config(cfg)[0])
+
+
+def summarize_run(series: dict, counters: dict, num_steps: int, step_length: float) -> dict:
+    """``zmerge_jax.metrics.summarize`` of one run (one environment)."""
+    from zmerge_jax.metrics import summarize
+    return summarize(series, counters, 1, num_steps, step_length)
+
+
+def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
+    """One closed-loop SUMO run; returns ``{"seed", "summary", "series"}`` (series: name -> (T,) array).
+
+    ``progress`` (optional): a queue that receives ``(seed, steps done since the last message)``.
+    """
+    import jax
+
+    from sumo_validate.env import SumoMergeEnv
+
+    cfg, policy = resolve(spec)
+    t_start = time.perf_counter()
+    decide = jax.jit(policy)
+    with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
+        params = twin.params
+        obs, state = twin.reset(seed)
+        key = jax.random.PRNGKey(seed)
+        rows, decision_s, step_s = [], [], []
+        for t in range(twin.num_steps):
+            key, key_policy, key_step = jax.random.split(key, 3)
+            t0 = time.perf_counter()
+            action = jax.block_until_ready(decide(key_policy, obs, state, params))
+            t1 = time.perf_counter()
+            obs, state, reward, done, info = twin.step(key_step, action)
+            row = dict(info["metrics"], reward_sum=reward.sum(), agent_steps=info["agents"].sum(),
+                       agent_dones=done.sum(), invalid_actions=sum(info["invalid_actions"].values()),
+                       **{f"reward_{k}": v.sum() for k, v in info["reward_terms"].items()})
+            rows.append({k: float(v) for k, v in jax.device_get(row).items()})
+            t2 = time.perf_counter()
+            decision_s.append(t1 - t0)
+            step_s.append(t2 - t0)
+            if progress is not None and (t + 1) % PROGRESS_EVERY == 0:
+                progress.put((seed, PROGRESS_EVERY))
+        counters, teleports = dict(twin._counters), twin.teleports
+    series = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+    series["decision_ms"] = np.array(decision_s) * MS
+    series["step_ms"] = np.array(step_s) * MS
+    summary = summarize_run(series, counters, len(rows), cfg.sim.step_length)
+    agent_steps = float(series["agent_steps"].sum())
+    summary.update(
+        seed=seed, method=cfg.env.method, penetration_rate=cfg.traffic.penetration_rate, teleports=teleports,
+        agent_steps=agent_steps,
+        reward_per_agent_step=float(series["reward_sum"].sum()) / max(agent_steps, 1.0),
+        invalid_action_share_pct=100.0 * float(series["invalid_actions"].sum()) / max(agent_steps, 1.0),
+        wall_s=time.perf_counter() - t_start)
+    for name in ("decision_ms", "step_ms"):
+        timed = series[name][1:] if len(rows) > 1 else series[name]  # step 0 compiles
+        for q in LATENCY_QUANTILES:
+            summary[f"{name}_p{q}"] = float(np.percentile(timed, q))
+    return dict(seed=seed, summary=summary, series=series)
+
+
+# --------------------------------------------------------------------------------------------------
+# Writing results
+# --------------------------------------------------------------------------------------------------
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_seed(out: Path, result: dict) -> None:
+    """``seed_<n>_series.csv`` (one row per step) and ``seed_<n>.json`` (the summary), each written atomically."""
+    seed, series = result["seed"], result["series"]
+    names = list(series)
+    table = np.column_stack([series[k] for k in names])
+    csv = out / f"seed_{seed}_series.csv"
+    tmp = csv.with_name(csv.name + ".tmp")
+    np.savetxt(tmp, table, delimiter=",", header=",".join(names), comments="", fmt="%.6g")
+    os.replace(tmp, csv)
+    _atomic_write(out / f"seed_{seed}.json", json.dumps(result["summary"], indent=2, default=float))
+
+
+def aggregate(summaries: list) -> dict:
+    """Mean and std (ddof 1; 0 for one seed) over seeds of every numeric figure."""
+    out = {}
+    for key in summaries[0] if summaries else ():
+        values = [s[key] for s in summaries if isinstance(s.get(key), (int, float)) and not isinstance(s.get(key), bool)]
+        if len(values) != len(summaries) or key == "seed":
+            continue
+        arr = np.asarray(values, dtype=np.float64)
+        finite = arr[np.isfinite(arr)]
+        out[key] = dict(mean=float(finite.mean()) if finite.size else math.nan,
+                        std=float(finite.std(ddof=1)) if finite.size > 1 else 0.0, n=int(finite.size))
+    return out
+
+
+def write_results(out: Path, spec: EvalSpec, seeds: list, summaries: dict, failures: dict) -> dict:
+    done = [summaries[s] for s in sorted(summaries)]
+    results = dict(spec=asdict(spec), seeds=list(seeds), finished=sorted(summaries), failed=failures,
+                   per_seed=done, aggregate=aggregate(done))
+    _atomic_write(out / "results.json", json.dumps(results, indent=2, default=str))
+    return results
+
+
+# --------------------------------------------------------------------------------------------------
+# Running seeds
+# --------------------------------------------------------------------------------------------------
+def _worker(spec: EvalSpec, seed: int, out: str, progress) -> None:
+    try:
+        write_seed(Path(out), run_seed(spec, seed, progress))
+    except BaseException:
+        _atomic_write(Path(out) / f"seed_{seed}.error.txt", traceback.format_exc())
+        raise
+
+
+def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> None:
+    ctx = multiprocessing.get_context("spawn")  # no fork after JAX has started; one libsumo per process
+    progress = ctx.Queue()
+    waiting, running = list(seeds), {}
+    while waiting or running:
+        while waiting and len(running) < workers:
+            seed = waiting.pop(0)
+            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), progress), daemon=True)
+            proc.start()
+            running[seed] = proc
+        try:
+            while True:
+                on_progress(*progress.get(timeout=POLL_S))
+        except queue.Empty:
+            pass
+        for seed, proc in list(running.items()):
+            if proc.exitcode is None:
+                continue
+            proc.join()
+            del running[seed]
+            result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
+            if proc.exitcode == 0 and result_file.is_file():
+                on_done(seed, json.loads(result_file.read_text()), None)
+            else:
+                error = (error_file.read_text().strip().splitlines() or ["?"])[-1] if error_file.is_file() else None
+                on_done(seed, None, error or f"the worker process died (exit code {proc.exitcode})")
+
+
+def _ray_task(spec: EvalSpec, seed: int, out: str) -> dict:
+    result = run_seed(spec, seed)
+    write_seed(Path(out), result)  # on a shared filesystem; the driver writes the summary again
+    return result["summary"]
+
+
+def _run_ray(spec, seeds, out: Path, on_done) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise EvalError("--backend ray needs Ray: pip install 'ray[default]' (or use --backend local)") from None
+    ray.init(ignore_reinit_error=True, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(_ray_task)
+    pending = {task.remote(spec, seed, str(out)): seed for seed in seeds}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        seed = pending.pop(ready[0])
+        try:
+            summary = ray.get(ready[0])
+        except Exception as err:  # a task that raised or whose worker died
+            on_done(seed, None, f"{type(err).__name__}: {str(err).strip().splitlines()[-1] if str(err).strip() else ''}")
+        else:
+            _atomic_write(out / f"seed_{seed}.json", json.dumps(summary, indent=2, default=float))
+            on_done(seed, summary, None)
+
+
+def run_seeds(spec: EvalSpec, seeds: list, out: Path, workers: int = 2, backend: str = "local",
+              show_progress: bool = True) -> dict:
+    """Run every seed; returns the final ``results.json`` content (see the module docstring)."""
+    from tqdm import tqdm
+
+    from sumo_validate.network import build_scenario
+
+    cfg, _ = resolve(spec)  # fail fast: a bad checkpoint or config is reported once, before any process starts
+    build_scenario(cfg, spec.settings, spec.duration)  # built once here, reused by every worker from the cache
+    out.mkdir(parents=True, exist_ok=True)
+    steps = int(round(spec.duration / cfg.sim.step_length))
+    summaries, failures = {}, {}
+    bar = tqdm(total=len(seeds) * steps, unit="step", desc=f"sumo-eval {len(seeds)} seeds", disable=not show_progress)
+
+    def on_progress(seed, n):
+        bar.update(n)
+
+    def on_done(seed, summary, error):
+        if summary is not None:
+            summaries[seed] = summary
+        else:
+            failures[seed] = error
+            bar.write(f"sumo-eval: seed {seed} failed: {error}")
+        write_results(out, spec, seeds, summaries, failures)
+
+    write_results(out, spec, seeds, summaries, failures)
+    try:
+        if backend == "ray":
+            _run_ray(spec, seeds, out, on_done)
+        elif backend == "local":
+            _run_local(spec, seeds, out, workers, on_progress, on_done)
+        else:
+            raise EvalError(f"unknown backend {backend!r}; allowed: local, ray")
+    finally:
+        bar.close()
+    return write_results(out, spec, seeds, summaries, failures)

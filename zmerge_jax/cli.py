@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: no policy, AVs drive as HVs in the bare simulator)")
     sim.add_argument("--method", choices=("zmerge", "baseline1", "baseline2", "baseline3", "hv"), default=None,
                      help="method whose action and observation masks apply (default: the config's env.method)")
+    from sumo_validate.cli import add_parser as add_sumo_eval  # SUMO itself is imported only when it runs
+    add_sumo_eval(sub)
     return parser
 
 
@@ -163,6 +165,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "simulate":
             return cmd_simulate(args)
+        if hasattr(args, "func"):
+            return args.func(args)
     except ConfigError as err:
         print(f"zmerge: config error: {err}", file=sys.stderr)
         return 2

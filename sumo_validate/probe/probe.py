@@ -1,7 +1,7 @@
 """Probe SUMO 1.28 IDM+LC2013 on the zmerge 320 m merge. Usage:
   probe.py --seed N [--overtake-right] [--lccoop X] [--log-insert K] [--tag T]
 Writes results/<tag>_s<seed>.json."""
-import argparse, json, math, os, sys
+import argparse, json, os
 import numpy as np
 import libsumo as ts, sumolib
 

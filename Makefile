@@ -13,7 +13,7 @@ $(PY):
 	$(PY) -m pip install --quiet --upgrade pip
 
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,sumo,pettingzoo]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -25,7 +25,7 @@ demo: install
 	$(VENV)/bin/zmerge simulate --config configs/default.yaml --envs $(DEMO_ENVS) --steps $(DEMO_STEPS) --plot results/demo
 
 lint: install
-	$(VENV)/bin/ruff check --select F,E9 zmerge_jax tests benchmarks
+	$(VENV)/bin/ruff check --select F,E9 zmerge_jax sumo_validate tests benchmarks
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py

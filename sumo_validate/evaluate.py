@@ -35,6 +35,7 @@ PROGRESS_EVERY = 100  # steps between progress messages of a worker
 POLL_S = 0.2          # s between looks at the workers
 MS = 1e3
 LATENCY_QUANTILES = (50, 90)
+WORKER_NAME = "sumo-eval-seed-"  # + seed: the name of a seed's process
 
 
 class EvalError(RuntimeError):
@@ -55,11 +56,12 @@ class EvalSpec:
 
 def load_checkpoint_policy(path: str):
     """``(Config, policy)`` from ``zmerge_jax.training.checkpoint.load_policy``, with clear errors."""
+    needs = "--checkpoint needs zmerge_jax.training.checkpoint.load_policy (the trainer)"
+    instead = "score a reference policy with --policy instead"
     try:
         from zmerge_jax.training.checkpoint import CheckpointError, load_policy
     except ImportError as err:
-        raise EvalError("--checkpoint needs zmerge_jax.training.checkpoint.load_policy (the trainer), which this "
-                        f"installation does not have ({err}); score a reference policy with --policy instead") from None
+        raise EvalError(f"{needs}, which this installation does not have ({err}); {instead}") from None
     p = Path(path)
     if not p.exists():
         raise EvalError(f"checkpoint not found: {p}")
@@ -67,6 +69,8 @@ def load_checkpoint_policy(path: str):
         return load_policy(p)
     except CheckpointError as err:
         raise EvalError(f"cannot use checkpoint {p}: {err}") from None
+    except ImportError as err:
+        raise EvalError(f"{needs}, which could not import what it needs ({err}); {instead}") from None
     except OSError as err:
         raise EvalError(f"cannot read checkpoint {p}: {err}") from None
 
@@ -205,7 +209,8 @@ def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> No
     while waiting or running:
         while waiting and len(running) < workers:
             seed = waiting.pop(0)
-            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), progress), daemon=True)
+            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), progress), daemon=True,
+                               name=f"{WORKER_NAME}{seed}")
             proc.start()
             running[seed] = proc
         try:

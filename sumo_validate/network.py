@@ -123,7 +123,7 @@ def _write_network(cfg: Config, settings: SumoSettings, out: Path) -> None:
     (out / "merge.nod.xml").write_text(
         "<nodes>\n"
         f'  <node id="start" x="0" y="0"/>\n'
-        f'  <node id="ramp_start" x="{r.ramp_start}" y="{-settings.ramp_offset}"/>\n'
+        f'  <node id="ramp_start" x="{r.ramp_start}" y="{-settings.lane_width * m}"/>\n'
         f'  <node id="merge_point" x="{r.merge_start}" y="0"/>\n'
         f'  <node id="accel_end" x="{r.accel_lane_end}" y="0"/>\n'
         f'  <node id="exit" x="{r.length}" y="0"/>\n'

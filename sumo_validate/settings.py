@@ -39,7 +39,7 @@ class SumoSettings:
     depart_pos: str = "base"         # departPos: back bumper at the lane start, as zmerge inserts
     av_speed_mode: int = 32          # speedMode of a controlled AV: all checks off, setSpeed applied exactly
     av_lane_change_mode: int = 0     # laneChangeMode of an AV whose lane changes the agent chooses
-    ramp_offset: float = 6.4         # m, lateral offset of the ramp's start node (2 lane widths; drawing only, its length is set)
+    lane_width: float = 3.2          # m, SUMO's default; the ramp starts mainline_lanes widths to the right (drawing only)
     length_tolerance: float = 0.01   # m, allowed difference between a built lane's length and the config
 
     def __post_init__(self):
@@ -54,8 +54,8 @@ class SumoSettings:
         if not 0 <= self.av_lane_change_mode < 2 ** 12:
             raise SettingsError(f"av_lane_change_mode = {self.av_lane_change_mode}; allowed: a laneChangeMode bitset "
                                 "in [0, 4095]")
-        if not self.ramp_offset > 0:
-            raise SettingsError(f"ramp_offset = {self.ramp_offset}; allowed: > 0 m")
+        if not self.lane_width > 0:
+            raise SettingsError(f"lane_width = {self.lane_width}; allowed: > 0 m")
         if not self.length_tolerance > 0:
             raise SettingsError(f"length_tolerance = {self.length_tolerance}; allowed: > 0 m")
 

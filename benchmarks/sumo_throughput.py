@@ -1,0 +1,173 @@
+"""SUMO beside the fast simulator on the same scenario, in one run: vehicle-steps per second and ratios.
+
+The scenario is the config's (default: the paper's demand), human-driven (PR 0), from an empty road for
+``--duration`` simulated seconds, built by ``sumo_validate.network`` from the same config. A vehicle-step is
+one vehicle on the road advanced by one step (SUMO: the ``running`` count of its summary output, or the
+length of ``vehicle.getIDList()``; zmerge: active slots). Measured, each the best of ``--repeat``:
+
+- ``sumo`` binary: the whole run as one process (``--summary-output`` for the vehicle count), wall time
+  including loading the network;
+- libsumo, bare: ``simulationStep()`` and ``getIDList()`` per step;
+- libsumo, reading: plus lane, position and speed of every vehicle (what the twin reads each step);
+- zmerge_jax: ``zmerge_jax.rollout.rollout`` of ``--envs`` environments (compiled first, then timed);
+- the closed-loop SUMO step with a reference policy (default rule, PR 0.6): ``sumo_validate.evaluate.run_seed``,
+  its per-step wall times (policy, profiler, libsumo control, SUMO step, reading back, reward, observation).
+
+    python benchmarks/sumo_throughput.py [--duration 300] [--envs 1 1024] [--repeat 2] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _devices  # noqa: E402,F401  (--host-devices, before JAX starts)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from zmerge_jax.config import load_config  # noqa: E402
+from zmerge_jax.rollout import rollout  # noqa: E402
+from zmerge_jax.simulator import Simulator  # noqa: E402
+from sumo_validate.evaluate import EvalSpec, run_seed  # noqa: E402
+from sumo_validate.network import build_scenario  # noqa: E402
+from sumo_validate.settings import SumoSettings, import_sumo  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = 1
+
+
+def best_of(repeat, fn):
+    """(best wall seconds, result of the best run)."""
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = fn()
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, out = wall, result
+    return best, out
+
+
+def sumo_binary(scenario, repeat):
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = Path(tmp) / "summary.xml"
+        cmd = scenario.sumo_args(SEED) + ["--summary-output", str(summary)]
+
+        def run():
+            subprocess.run(cmd, check=True, capture_output=True)
+            steps = ET.parse(summary).getroot().findall("step")
+            return len(steps), sum(int(s.get("running")) for s in steps)
+
+        wall, (steps, vehicle_steps) = best_of(repeat, run)
+    return dict(wall_s=wall, steps=steps, vehicle_steps=vehicle_steps)
+
+
+def libsumo_loop(scenario, num_steps, repeat, read):
+    ts, _ = import_sumo()
+    lane_map = scenario.lane_map
+
+    def run():
+        ts.start(scenario.sumo_args(SEED))
+        vehicle_steps = 0
+        try:
+            for _ in range(num_steps):
+                ts.simulationStep()
+                ids = ts.vehicle.getIDList()
+                vehicle_steps += len(ids)
+                if read:
+                    for vid in ids:
+                        lane_map[ts.vehicle.getLaneID(vid)]
+                        ts.vehicle.getLanePosition(vid)
+                        ts.vehicle.getSpeed(vid)
+        finally:
+            ts.close()
+        return vehicle_steps
+
+    wall, vehicle_steps = best_of(repeat, run)
+    return dict(wall_s=wall, steps=num_steps, vehicle_steps=vehicle_steps)
+
+
+def zmerge_rollout(cfg, num_envs, num_steps, repeat):
+    sim, params = Simulator.from_config(cfg)
+    key = jax.random.PRNGKey(SEED)
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout(sim, key, params, num_envs, num_steps))  # compile + one run
+    compile_and_first = time.perf_counter() - t0
+    wall, (_, metrics) = best_of(repeat, lambda: jax.block_until_ready(rollout(sim, key, params, num_envs, num_steps)))
+    return dict(wall_s=wall, steps=num_steps * num_envs, envs=num_envs, vehicle_steps=float(np.asarray(metrics["active"]).sum()),
+                compile_and_first_run_s=compile_and_first)
+
+
+def closed_loop(args, settings):
+    spec = EvalSpec(config=str(args.config), overrides=(f"traffic.penetration_rate={args.pr}",), policy=args.policy,
+                    duration=args.duration, settings=settings)
+    result = run_seed(spec, SEED)
+    s, series = result["summary"], result["series"]
+    loop_s = float(series["step_ms"][1:].sum()) / 1e3  # step 0 compiles
+    return dict(wall_s=loop_s, steps=len(series["step_ms"]) - 1, vehicle_steps=float(series["active"][1:].sum()),
+                agent_steps=float(series["agent_steps"][1:].sum()), policy=args.policy, penetration_rate=args.pr,
+                step_ms_p50=s["step_ms_p50"], step_ms_p90=s["step_ms_p90"],
+                decision_ms_p50=s["decision_ms_p50"], decision_ms_p90=s["decision_ms_p90"])
+
+
+def rates(row):
+    row["steps_per_s"] = row["steps"] / row["wall_s"]
+    row["vehicle_steps_per_s"] = row["vehicle_steps"] / row["wall_s"]
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(ROOT / "configs" / "default.yaml"))
+    parser.add_argument("--duration", type=float, default=300.0, help="simulated seconds (default: %(default)s)")
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 1024], help="zmerge environment counts")
+    parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--policy", default="rule", help="policy of the closed-loop step")
+    parser.add_argument("--pr", type=float, default=0.6, help="penetration rate of the closed-loop step")
+    parser.add_argument("--host-devices", type=int, default=1, help="XLA CPU devices (read before JAX starts)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+
+    cfg = load_config(args.config, ["traffic.penetration_rate=0.0"])
+    settings = SumoSettings(cache_dir=tempfile.mkdtemp(prefix="zmerge_bench_sumo_"))
+    scenario = build_scenario(cfg, settings, args.duration)
+    num_steps = int(round(args.duration / cfg.sim.step_length))
+    rows = {"sumo binary": rates(sumo_binary(scenario, args.repeat)),
+            "libsumo, bare": rates(libsumo_loop(scenario, num_steps, args.repeat, read=False)),
+            "libsumo, reading lane/pos/speed": rates(libsumo_loop(scenario, num_steps, args.repeat, read=True))}
+    for n in args.envs:
+        rows[f"zmerge_jax, {n} envs"] = rates(zmerge_rollout(cfg, n, num_steps, args.repeat))
+    rows[f"SUMO closed loop, {args.policy} policy, PR {args.pr}"] = rates(closed_loop(args, settings))
+    reference = rows["sumo binary"]["vehicle_steps_per_s"]
+    for row in rows.values():
+        row["ratio_to_sumo_binary"] = row["vehicle_steps_per_s"] / reference
+    meta = dict(date=time.strftime("%Y-%m-%d"), machine=f"{platform.machine()}, {os.cpu_count()} cores",
+                python=platform.python_version(), jax=jax.__version__, duration_s=args.duration,
+                sumo=import_sumo()[0].getVersion()[1], load_average=os.getloadavg())
+    if args.json:
+        print(json.dumps(dict(meta=meta, rows=rows), indent=2, default=float))
+        return 0
+    print(f"{meta}")
+    print(f"{'run':<44} {'steps/s':>10} {'vehicle-steps/s':>16} {'ratio to sumo':>14}")
+    for name, row in rows.items():
+        print(f"{name:<44} {row['steps_per_s']:>10,.0f} {row['vehicle_steps_per_s']:>16,.0f} "
+              f"{row['ratio_to_sumo_binary']:>14.2f}")
+    cl = rows[f"SUMO closed loop, {args.policy} policy, PR {args.pr}"]
+    print(f"closed-loop step p50 {cl['step_ms_p50']:.2f} ms, p90 {cl['step_ms_p90']:.2f} ms; "
+          f"decision p50 {cl['decision_ms_p50']:.3f} ms, p90 {cl['decision_ms_p90']:.3f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -138,6 +138,11 @@ class SumoMergeEnv:
         self.close()
 
     @property
+    def counters(self) -> dict:
+        """The run's cumulative ``Counters`` (inserted, exited, collided, ramp_success, ...), as ints."""
+        return dict(self._counters)
+
+    @property
     def vehicle_ids(self) -> list:
         """SUMO id of each slot of the current state (None where empty)."""
         return list(self._vid)

@@ -91,10 +91,6 @@ def resolve(spec: EvalSpec):
     return cfg, POLICIES[spec.policy](MergeEnv.from_config(cfg)[0])
 
 
-def summarize_run(series: dict, counters: dict, num_steps: int, step_length: float) -> dict:
-    """``zmerge_jax.metrics.summarize`` of one run (one environment)."""
-    from zmerge_jax.metrics import summarize
-    return summarize(series, counters, 1, num_steps, step_length)
 
 
 def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
@@ -104,6 +100,7 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
     """
     import jax
 
+    from zmerge_jax.metrics import summarize
     from sumo_validate.env import SumoMergeEnv
 
     cfg, policy = resolve(spec)
@@ -129,11 +126,12 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
             step_s.append(t2 - t0)
             if progress is not None and (t + 1) % PROGRESS_EVERY == 0:
                 progress.put((seed, PROGRESS_EVERY))
-        counters, teleports = dict(twin._counters), twin.teleports
+        teleports = twin.teleports
     series = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     series["decision_ms"] = np.array(decision_s) * MS
     series["step_ms"] = np.array(step_s) * MS
-    summary = summarize_run(series, counters, len(rows), cfg.sim.step_length)
+    # the series carry every counter's per-step increase (``count_*``), as the fast simulator's do
+    summary = summarize(series, 1, len(rows), cfg.sim.step_length)
     agent_steps = float(series["agent_steps"].sum())
     summary.update(
         seed=seed, method=cfg.env.method, penetration_rate=cfg.traffic.penetration_rate, teleports=teleports,

@@ -15,7 +15,6 @@ x = 1 km is resolved to 6e-5 m, a speed near 25 m/s to 2e-6 m/s), SUMO in float6
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -153,10 +152,8 @@ def traffic(config: str | Path = DEFAULT_CONFIG, overrides: tuple = (), seeds: i
     hv = load_config(config, list(overrides))
     sim, params = Simulator.from_config(hv)
     steps = int(round(duration / hv.sim.step_length))
-    final, metrics = rollout(sim, jax.random.PRNGKey(hv.seed), params, envs, steps)
-    series = {k: np.asarray(v).sum(axis=0) for k, v in metrics.items()}
-    counters = {f.name: np.asarray(getattr(final.counters, f.name)) for f in dataclasses.fields(final.counters)}
-    zmerge = summarize(series, counters, envs, steps, hv.sim.step_length)
+    _, metrics = rollout(sim, jax.random.PRNGKey(hv.seed), params, envs, steps)
+    zmerge = summarize({k: np.asarray(v).sum(axis=0) for k, v in metrics.items()}, envs, steps, hv.sim.step_length)
     return dict(sumo=sumo["aggregate"], zmerge=zmerge, seeds=seeds, envs=envs, duration=duration,
                 failed=sumo["failed"], sumo_results=str(out / "results.json"))
 

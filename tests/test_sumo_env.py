@@ -123,7 +123,7 @@ def test_av_actions_are_carried_out_in_sumo_as_decoded(quiet_twin):
     expected = next_speed(20.0, 32.0, leader=(130.0 - 5.0 - 100.0, 20.0), s0=15.0)
     assert expected < 20.0 - 1.0 * DT  # brakes clearly (with s0 = 2.5 it would not)
     assert ts.vehicle.getSpeed("gapper") == pytest.approx(expected, abs=1e-6)
-    c = twin._counters
+    c = twin.counters
     assert c["ramp_merged"] == 1 and c["ramp_success"] == 1 and c["lane_changes"] == 1
 
 
@@ -159,7 +159,7 @@ def test_collision_and_ramp_accounting_on_a_scripted_scenario(quiet_twin):
     ts = twin.libsumo
     assert "lead" not in ts.vehicle.getIDList() and "rear" not in ts.vehicle.getIDList()  # removed (collision.action)
     assert ts.vehicle.getLaneID("stopper") == "merge_1" and ts.vehicle.getLaneID("quick") == "merge_1"
-    c = twin._counters
+    c = twin.counters
     assert (c["collided"], c["av_collided"], c["exited"]) == (2, 2, 0)
     assert (c["ramp_merged"], c["ramp_success"], c["ramp_failed"]) == (2, 1, 1)  # "stopper" stopped first
     assert bool(state.sim.vehicles.stopped[slot_of(twin, "stopper")])

@@ -54,8 +54,11 @@ class EvalSpec:
     settings: SumoSettings = field(default_factory=SumoSettings)
 
 
-def load_checkpoint_policy(path: str):
-    """``(Config, policy)`` from ``zmerge_jax.training.checkpoint.load_policy``, with clear errors."""
+def load_checkpoint_policy(path: str, capacity: int | None = None):
+    """``(Config, policy)`` from ``zmerge_jax.training.checkpoint.load_policy``, with clear errors.
+
+    ``capacity``: the number of vehicle slots the policy will see when it differs from the checkpoint's.
+    """
     needs = "--checkpoint needs zmerge_jax.training.checkpoint.load_policy (the trainer)"
     instead = "score a reference policy with --policy instead"
     try:
@@ -66,7 +69,7 @@ def load_checkpoint_policy(path: str):
     if not p.exists():
         raise EvalError(f"checkpoint not found: {p}")
     try:
-        return load_policy(p)
+        return load_policy(p) if capacity is None else load_policy(p, capacity=capacity)
     except CheckpointError as err:
         raise EvalError(f"cannot use checkpoint {p}: {err}") from None
     except ImportError as err:
@@ -80,8 +83,14 @@ def resolve(spec: EvalSpec):
     from zmerge_jax.config import Config, apply_overrides, from_dict, load_config, to_dict
 
     if spec.checkpoint:
-        cfg, policy = load_checkpoint_policy(spec.checkpoint)
-        return from_dict(Config, apply_overrides(to_dict(cfg), list(spec.overrides))), policy
+        trained, policy = load_checkpoint_policy(spec.checkpoint)
+        cfg = from_dict(Config, apply_overrides(to_dict(trained), list(spec.overrides)))
+        if cfg.env.method != trained.env.method:
+            raise EvalError(f"checkpoint {spec.checkpoint} holds a {trained.env.method!r} policy; it cannot be scored "
+                            f"as {cfg.env.method!r} (drop the env.method override)")
+        if cfg.traffic.max_vehicles != trained.traffic.max_vehicles:  # the policy packs agents into that many rows
+            _, policy = load_checkpoint_policy(spec.checkpoint, capacity=cfg.traffic.max_vehicles)
+        return cfg, policy
     from zmerge_jax.agents.reference import POLICIES
     from zmerge_jax.env import MergeEnv
 
@@ -239,7 +248,7 @@ def _run_ray(spec, seeds, out: Path, on_done) -> None:
     try:
         import ray
     except ImportError:
-        raise EvalError("--backend ray needs Ray: pip install 'ray[default]' (or use --backend local)") from None
+        raise EvalError("--backend ray needs Ray: pip install -e '.[ray]' (or use --backend local)") from None
     ray.init(ignore_reinit_error=True, log_to_driver=False)
     task = ray.remote(num_cpus=1)(_ray_task)
     pending = {task.remote(spec, seed, str(out)): seed for seed in seeds}

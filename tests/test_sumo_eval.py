@@ -15,11 +15,11 @@ pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[s
 
 from tests.conftest import DEFAULT_CONFIG, ROOT  # noqa: E402
 from zmerge_jax.cli import main  # noqa: E402
+from zmerge_jax.config import load_config  # noqa: E402
 from sumo_validate.evaluate import WORKER_NAME, EvalSpec, run_seeds  # noqa: E402
 from sumo_validate.settings import SumoSettings  # noqa: E402
 
 SMALL = ["--set", "traffic.max_vehicles=64"]
-TRAINER_CHECKPOINT = ROOT / "zmerge_jax" / "training" / "checkpoint.py"  # the trainer's load_policy (issue 4)
 
 
 @pytest.fixture(scope="module")
@@ -82,24 +82,59 @@ def test_a_seed_whose_process_dies_is_reported_and_the_others_are_kept(tmp_path,
     assert (tmp_path / "seed_1.json").is_file() and not (tmp_path / "seed_2.json").exists()
 
 
-def test_checkpoint_errors_are_clear(tmp_path, cache, capsys):
+@pytest.fixture(scope="module")
+def smoke_checkpoint(tmp_path_factory):
+    """A checkpoint written by the trainer's own ``save`` of a freshly initialised smoke learner (untrained: the
+    loading and scoring path is under test here, not the policy's quality)."""
+    import jax
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.train import Trainer
+    cfg = load_config(ROOT / "configs" / "smoke.yaml", ["train.num_envs=1", "train.eval_envs=1",
+                                                         "train.buffer_size=1000", "train.batch_size=8"])
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    checkpoint.save(out, cfg, Trainer(cfg).init(jax.random.PRNGKey(0)))
+    return out
+
+
+def test_sumo_eval_of_a_smoke_checkpoint_end_to_end(smoke_checkpoint, tmp_path, cache, capsys):
+    out = tmp_path / "eval"
+    rc = main(["sumo-eval", "--checkpoint", str(smoke_checkpoint), "--seeds", "1", "--duration", "4",
+               "--out", str(out), "--cache-dir", cache, "--json"])
+    assert rc == 0, capsys.readouterr().err
+    results = json.loads((out / "results.json").read_text())
+    assert results["finished"] == [1] and results["spec"]["checkpoint"] == str(smoke_checkpoint)
+    summary = json.loads((out / "seed_1.json").read_text())
+    assert summary["method"] == "zmerge" and summary["agent_steps"] > 0 and summary["steps"] == 40
+    assert summary["decision_ms_p50"] > 0 and (out / "seed_1_series.csv").is_file()
+
+
+def test_checkpoint_errors_are_clear(smoke_checkpoint, tmp_path, cache, capsys):
+    from flax import serialization
     garbage = tmp_path / "not_a_checkpoint.msgpack"
     garbage.write_bytes(b"\x00 definitely not a checkpoint")
-    rc = main(["sumo-eval", "--checkpoint", str(garbage), "--seeds", "1", "--duration", "1", "--cache-dir", cache,
-               "--out", str(tmp_path / "o")])
-    err = capsys.readouterr().err
-    assert rc == 2
-    if not TRAINER_CHECKPOINT.is_file():
-        assert "needs zmerge_jax.training.checkpoint.load_policy" in err and "--policy" in err
-    else:
-        assert f"cannot use checkpoint {garbage}" in err
-    rc = main(["sumo-eval", "--checkpoint", str(tmp_path / "missing"), "--seeds", "1", "--cache-dir", cache])
-    err = capsys.readouterr().err
-    assert rc == 2 and ("checkpoint not found" in err or "needs zmerge_jax.training.checkpoint" in err)
+    common = ["--seeds", "1", "--duration", "1", "--cache-dir", cache, "--out", str(tmp_path / "o")]
+    assert main(["sumo-eval", "--checkpoint", str(garbage), *common]) == 2
+    assert f"cannot use checkpoint {garbage}" in capsys.readouterr().err
+    assert main(["sumo-eval", "--checkpoint", str(tmp_path / "missing"), *common]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    # another observation layout: the trainer's check, reported by sumo-eval
+    payload = serialization.msgpack_restore((smoke_checkpoint / "policy.msgpack").read_bytes())
+    meta = json.loads(payload["meta"])
+    meta["obs_layout"], meta["obs_dim"] = "an-older-layout-40", 40
+    payload["meta"] = json.dumps(meta)
+    other = tmp_path / "other_layout.msgpack"
+    other.write_bytes(serialization.msgpack_serialize(payload))
+    assert main(["sumo-eval", "--checkpoint", str(other), *common]) == 2
+    assert "observation layout 'an-older-layout-40'" in capsys.readouterr().err
+    # another method: a checkpoint is scored as what it was trained for
+    assert main(["sumo-eval", "--checkpoint", str(smoke_checkpoint), "--set", "env.method=baseline1", *common]) == 2
+    assert "holds a 'zmerge' policy" in capsys.readouterr().err
+    assert main(["sumo-eval", "--checkpoint", str(smoke_checkpoint), "--config", str(DEFAULT_CONFIG), *common]) == 2
+    assert "a checkpoint carries its own config" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
 def test_ray_backend_without_ray_says_what_to_install(tmp_path, cache, capsys):
     rc = main(["sumo-eval", "--policy", "keep", "--config", str(DEFAULT_CONFIG), "--seeds", "1", "--duration", "1",
                "--backend", "ray", "--cache-dir", cache, "--out", str(tmp_path / "o"), *SMALL])
-    assert rc == 2 and "pip install 'ray[default]'" in capsys.readouterr().err
+    assert rc == 2 and "pip install -e '.[ray]'" in capsys.readouterr().err

@@ -32,6 +32,7 @@ PLATOON_LEADER_X = 300.0     # m, front bumper of the leader at t = 0
 PLATOON_GAP = 40.0           # m, initial bumper gaps
 PLATOON_SPEED = 25.0         # m/s, initial speed of every vehicle
 PLATOON_FOLLOWERS = 4
+PER_RUN_TOTALS = ("vehicle_steps", "collisions", "ramp_resolved", "ramp_inserted")
 TRAFFIC_METRICS = (
     ("average_speed_mps", "mean speed, m/s", "{:.2f}"),
     ("mean_vehicles_on_road", "vehicles on the segment", "{:.1f}"),
@@ -42,7 +43,8 @@ TRAFFIC_METRICS = (
     ("queue_premerge_mean", "queue, pre-merging mainline, veh", "{:.2f}"),
     ("queue_ramp_mean", "queue, on-ramp, veh", "{:.2f}"),
     ("ramp_success_rate_pct", "ramp success rate, %", "{:.1f}"),
-    ("ramp_resolved", "ramp vehicles resolved", "{:.1f}"),
+    ("ramp_inserted", "ramp vehicles inserted per run", "{:.1f}"),
+    ("ramp_resolved", "ramp vehicles resolved per run", "{:.1f}"),
     ("mean_abs_accel_mps2", "|a| mean, m/s^2", "{:.2f}"),
     ("share_above_comfort_pct", "|a| > 1.47 m/s^2, %", "{:.1f}"),
     ("lane_changes_per_veh", "lane changes per vehicle", "{:.3f}"),
@@ -154,6 +156,7 @@ def traffic(config: str | Path = DEFAULT_CONFIG, overrides: tuple = (), seeds: i
     steps = int(round(duration / hv.sim.step_length))
     _, metrics = rollout(sim, jax.random.PRNGKey(hv.seed), params, envs, steps)
     zmerge = summarize({k: np.asarray(v).sum(axis=0) for k, v in metrics.items()}, envs, steps, hv.sim.step_length)
+    zmerge.update({k: zmerge[k] / envs for k in PER_RUN_TOTALS})  # totals over envs -> per run, as SUMO's per seed
     return dict(sumo=sumo["aggregate"], zmerge=zmerge, seeds=seeds, envs=envs, duration=duration,
                 failed=sumo["failed"], sumo_results=str(out / "results.json"))
 

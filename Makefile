@@ -5,6 +5,8 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 DEMO_ENVS  ?= 256
 DEMO_STEPS ?= 3000
+# what make demo scores in SUMO, e.g. make demo DEMO_SUMO="--checkpoint runs/NAME"
+DEMO_SUMO  ?= --policy rule
 
 .PHONY: install test demo bench lint clean
 
@@ -23,6 +25,7 @@ test: install
 
 demo: install
 	$(VENV)/bin/zmerge simulate --config configs/default.yaml --envs $(DEMO_ENVS) --steps $(DEMO_STEPS) --plot results/demo
+	$(VENV)/bin/zmerge sumo-eval $(DEMO_SUMO) --seeds 2 --duration 120 --out results/demo/sumo
 
 lint: install
 	$(VENV)/bin/ruff check --select F,E9 zmerge_jax sumo_validate tests benchmarks

@@ -33,6 +33,7 @@ lint: install
 bench: install
 	$(PY) benchmarks/sim_throughput.py
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/sumo_throughput.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -76,6 +76,8 @@ def sumo_binary(scenario, repeat):
 def libsumo_loop(scenario, num_steps, repeat, read):
     ts, _ = import_sumo()
     lane_map = scenario.lane_map
+    ts.start(scenario.sumo_args(SEED))  # warm-up: the first start in a process loads SUMO's data
+    ts.close()
 
     def run():
         ts.start(scenario.sumo_args(SEED))

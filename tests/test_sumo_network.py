@@ -15,6 +15,9 @@ from sumo_validate.network import MERGE, NetworkError, build_scenario, scenario_
 from sumo_validate.settings import SettingsError, SumoSettings  # noqa: E402
 
 
+SUMO_POSITION_EPS = 0.1  # m, SUMO's POSITION_EPS
+
+
 @pytest.fixture(scope="module")
 def settings(tmp_path_factory):
     return SumoSettings(cache_dir=str(tmp_path_factory.mktemp("sumo_cache")))
@@ -91,3 +94,26 @@ def test_missing_sumo_names_the_extra():
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert "pip install -e '.[sumo]'" in done.stderr
+
+
+@pytest.mark.parametrize("pr,expected", [(1.0, {"av"}), (0.0, {"hv"})])
+def test_sumo_draws_the_types_and_inserts_at_the_lane_start(settings, pr, expected):
+    """SUMO facts the twin relies on: the vTypeDistribution gives AVs with probability PR (0 and 1 included);
+    departPos "base" puts a flow vehicle's front at one length + SUMO's POSITION_EPS (0.1 m) from the lane
+    start (zmerge inserts it at one length: a 0.1 m difference, docs/sumo_twin.md), where it stands after its
+    insertion step."""
+    import libsumo
+    cfg = load_config(DEFAULT_CONFIG, [f"traffic.penetration_rate={pr}"])
+    scenario = build_scenario(cfg, settings, duration=10.0)
+    libsumo.start(scenario.sumo_args(seed=4))
+    types, first_positions = set(), []
+    try:
+        for _ in range(60):
+            libsumo.simulationStep()
+            for vid in libsumo.simulation.getDepartedIDList():
+                types.add(libsumo.vehicle.getTypeID(vid))
+                first_positions.append(libsumo.vehicle.getLanePosition(vid))
+    finally:
+        libsumo.close()
+    assert types == expected and len(first_positions) > 5
+    assert first_positions == pytest.approx([cfg.driver.length + SUMO_POSITION_EPS] * len(first_positions))

@@ -5,8 +5,10 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 DEMO_ENVS  ?= 256
 DEMO_STEPS ?= 3000
-# what make demo scores in SUMO, e.g. make demo DEMO_SUMO="--checkpoint runs/NAME"
-DEMO_SUMO  ?= --policy rule
+DEMO_MINUTES ?= 10
+DEMO_RUN   ?= results/demo-run
+# what make demo scores in SUMO (default: the run just trained), e.g. DEMO_SUMO="--policy rule"
+DEMO_SUMO  ?= --checkpoint $(DEMO_RUN)
 
 .PHONY: install test demo bench lint clean
 
@@ -23,8 +25,13 @@ install: $(STAMP)
 test: install
 	$(PY) -m pytest -q -n 2 tests
 
+# The fast simulator on the paper's scenario, then zmerge trained for DEMO_MINUTES (configs/fast.yaml; an
+# interrupted demo resumes its run) and scored beside the keep and rule policies.
 demo: install
 	$(VENV)/bin/zmerge simulate --config configs/default.yaml --envs $(DEMO_ENVS) --steps $(DEMO_STEPS) --plot results/demo
+	$(VENV)/bin/zmerge train --config configs/fast.yaml --out $(DEMO_RUN) --max-minutes $(DEMO_MINUTES) \
+		$(if $(wildcard $(DEMO_RUN)/checkpoint.msgpack),--resume)
+	$(VENV)/bin/zmerge eval --checkpoint $(DEMO_RUN)
 	$(VENV)/bin/zmerge sumo-eval $(DEMO_SUMO) --seeds 2 --duration 120 --out results/demo/sumo
 
 lint: install
@@ -33,6 +40,7 @@ lint: install
 bench: install
 	$(PY) benchmarks/sim_throughput.py
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/sumo_throughput.py
 
 clean:

@@ -56,7 +56,7 @@ class MergeEnv:
         sim, params = Simulator.from_config(cfg)
         a = cfg.agent
         env = cls(sim=sim, spec=method_spec(cfg.env.method),
-                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max),
+                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max, a.shield),
                   episode_steps=cfg.env.episode_steps, rsu_period_steps=cfg.v2x.rsu_period_steps,
                   latency_steps=cfg.v2x.latency_steps, lossy_v2x=cfg.v2x.packet_loss > 0)
         return env, make_params(cfg)
@@ -113,8 +113,9 @@ class MergeEnv:
         """
         veh = state.sim.vehicles
         kind, invalid = profile(params, self.sim.layout, veh, state.sim.sorted_keys, action, state.agents, self.spec,
-                                state.neighbours)
-        control, min_gap = decode(params, veh, kind, action, state.agents, self.spec, self.limits)
+                                state.neighbours, self.limits.shield)
+        control, min_gap = decode(params, veh, kind, action, state.agents, self.spec, self.limits,
+                                  state.neighbours[0])
         return control, min_gap, kind, invalid
 
     def after_sim_step(self, key_channel: jax.Array, params: SimParams, state: EnvState, new_sim: SimState, events):

@@ -7,6 +7,8 @@ DEMO_ENVS  ?= 256
 DEMO_STEPS ?= 3000
 DEMO_MINUTES ?= 10
 DEMO_RUN   ?= results/demo-run
+# what make demo scores in SUMO (default: the run just trained), e.g. DEMO_SUMO="--policy rule"
+DEMO_SUMO  ?= --checkpoint $(DEMO_RUN)
 
 .PHONY: install test demo bench lint clean
 
@@ -15,7 +17,7 @@ $(PY):
 	$(PY) -m pip install --quiet --upgrade pip
 
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,sumo,pettingzoo]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -30,14 +32,16 @@ demo: install
 	$(VENV)/bin/zmerge train --config configs/fast.yaml --out $(DEMO_RUN) --max-minutes $(DEMO_MINUTES) \
 		$(if $(wildcard $(DEMO_RUN)/checkpoint.msgpack),--resume)
 	$(VENV)/bin/zmerge eval --checkpoint $(DEMO_RUN)
+	$(VENV)/bin/zmerge sumo-eval $(DEMO_SUMO) --seeds 2 --duration 120 --out results/demo/sumo
 
 lint: install
-	$(VENV)/bin/ruff check --select F,E9 zmerge_jax tests benchmarks
+	$(VENV)/bin/ruff check --select F,E9 zmerge_jax sumo_validate tests benchmarks
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/sumo_throughput.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

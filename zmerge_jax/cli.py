@@ -3,6 +3,7 @@
     zmerge simulate --config configs/default.yaml --envs E --steps N [--policy keep|random|rule] [--json] [--plot DIR]
     zmerge train --config configs/fast.yaml --method zmerge --out runs/NAME [--resume] [--max-minutes M]
     zmerge eval --checkpoint runs/NAME [--pr 0.6] [--episodes N] [--json]
+    zmerge sumo-eval [--checkpoint runs/NAME | --policy keep|rule] [--pr 0.6] [--seeds 5] [--json]   (SUMO twin)
 """
 from __future__ import annotations
 
@@ -66,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="steps per episode (default: the run's train.eval_steps)")
     ev.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's train.eval_seed)")
     ev.add_argument("--json", action="store_true", help="print the results as JSON")
+    from sumo_validate.cli import add_parser as add_sumo_eval  # SUMO itself is imported only when it runs
+    add_sumo_eval(sub)
     return parser
 
 
@@ -271,6 +274,8 @@ def main(argv=None) -> int:
             return cmd_train(args)
         if args.command == "eval":
             return cmd_eval(args)
+        if hasattr(args, "func"):
+            return args.func(args)
     except ConfigError as err:
         print(f"zmerge: config error: {err}", file=sys.stderr)
         return 2

@@ -1,0 +1,140 @@
+"""``zmerge sumo-eval`` end to end with real SUMO: results written, a dying seed reported, clear errors."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import multiprocessing
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
+
+from tests.conftest import DEFAULT_CONFIG, ROOT  # noqa: E402
+from zmerge_jax.cli import main  # noqa: E402
+from zmerge_jax.config import load_config  # noqa: E402
+from sumo_validate.evaluate import WORKER_NAME, EvalSpec, run_seeds  # noqa: E402
+from sumo_validate.settings import SumoSettings  # noqa: E402
+
+SMALL = ["--set", "traffic.max_vehicles=64"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("sumo_cache"))
+
+
+def test_sumo_eval_rule_policy_end_to_end(tmp_path, cache, capsys):
+    out = tmp_path / "eval"
+    rc = main(["sumo-eval", "--config", str(DEFAULT_CONFIG), "--policy", "rule", "--pr", "0.6", "--seeds", "2",
+               "--duration", "6", "--out", str(out), "--cache-dir", cache, "--json", *SMALL])
+    assert rc == 0
+    printed = json.loads(capsys.readouterr().out)
+    results = json.loads((out / "results.json").read_text())
+    assert results["finished"] == [1, 2] and results["failed"] == {} and printed["finished"] == [1, 2]
+    agg = results["aggregate"]
+    for key in ("average_speed_mps", "av_collision_rate_pct", "ramp_success_rate_pct", "queue_accel_lane_mean",
+                "outflow_veh_per_h", "backlog_final_mean", "decision_ms_p50", "decision_ms_p90", "step_ms_p50",
+                "step_ms_p90", "reward_per_agent_step"):
+        assert key in agg and agg[key]["n"] >= 1
+    assert agg["decision_ms_p90"]["mean"] >= agg["decision_ms_p50"]["mean"] > 0
+    assert agg["step_ms_p50"]["mean"] > agg["decision_ms_p50"]["mean"]  # the step includes the decision
+    assert agg["vehicle_steps"]["mean"] > 0 and agg["agent_steps"]["mean"] > 0
+    for seed in (1, 2):
+        summary = json.loads((out / f"seed_{seed}.json").read_text())
+        assert summary["seed"] == seed and summary["steps"] == 60 and summary["penetration_rate"] == 0.6
+        lines = (out / f"seed_{seed}_series.csv").read_text().splitlines()
+        header = lines[0].split(",")
+        assert len(lines) == 61 and {"active", "speed_sum", "decision_ms", "step_ms", "reward_sum"} <= set(header)
+    # two seeds of one scenario differ (SUMO's seed drives the Poisson demand)
+    s1, s2 = (json.loads((out / f"seed_{s}.json").read_text()) for s in (1, 2))
+    assert s1["vehicle_steps"] != s2["vehicle_steps"]
+
+
+def test_a_seed_whose_process_dies_is_reported_and_the_others_are_kept(tmp_path, cache):
+    spec = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=64",), policy="keep", duration=20.0,
+                    settings=SumoSettings(cache_dir=cache))
+    killed = []
+
+    def kill_seed_2():  # SIGKILL the seed-2 process this test started, by its pid, while it starts up
+        deadline = time.time() + 60
+        while time.time() < deadline and not killed:
+            for proc in multiprocessing.active_children():
+                if proc.name == f"{WORKER_NAME}2" and proc.pid:
+                    time.sleep(1.0)
+                    os.kill(proc.pid, signal.SIGKILL)
+                    killed.append(proc.pid)
+                    break
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_seed_2)
+    killer.start()
+    results = run_seeds(spec, [1, 2], tmp_path, workers=2, show_progress=False)
+    killer.join()
+    assert killed
+    assert results["finished"] == [1] and list(results["failed"]) == [2]
+    assert "died" in results["failed"][2] and "-9" in results["failed"][2]
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["finished"] == [1] and on_disk["per_seed"][0]["seed"] == 1
+    assert (tmp_path / "seed_1.json").is_file() and not (tmp_path / "seed_2.json").exists()
+
+
+@pytest.fixture(scope="module")
+def smoke_checkpoint(tmp_path_factory):
+    """A checkpoint written by the trainer's own ``save`` of a freshly initialised smoke learner (untrained: the
+    loading and scoring path is under test here, not the policy's quality)."""
+    import jax
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.train import Trainer
+    cfg = load_config(ROOT / "configs" / "smoke.yaml", ["train.num_envs=1", "train.eval_envs=1",
+                                                         "train.buffer_size=1000", "train.batch_size=8"])
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    checkpoint.save(out, cfg, Trainer(cfg).init(jax.random.PRNGKey(0)))
+    return out
+
+
+def test_sumo_eval_of_a_smoke_checkpoint_end_to_end(smoke_checkpoint, tmp_path, cache, capsys):
+    out = tmp_path / "eval"
+    rc = main(["sumo-eval", "--checkpoint", str(smoke_checkpoint), "--seeds", "1", "--duration", "4",
+               "--out", str(out), "--cache-dir", cache, "--json"])
+    assert rc == 0, capsys.readouterr().err
+    results = json.loads((out / "results.json").read_text())
+    assert results["finished"] == [1] and results["spec"]["checkpoint"] == str(smoke_checkpoint)
+    summary = json.loads((out / "seed_1.json").read_text())
+    assert summary["method"] == "zmerge" and summary["agent_steps"] > 0 and summary["steps"] == 40
+    assert summary["decision_ms_p50"] > 0 and (out / "seed_1_series.csv").is_file()
+
+
+def test_checkpoint_errors_are_clear(smoke_checkpoint, tmp_path, cache, capsys):
+    from flax import serialization
+    garbage = tmp_path / "not_a_checkpoint.msgpack"
+    garbage.write_bytes(b"\x00 definitely not a checkpoint")
+    common = ["--seeds", "1", "--duration", "1", "--cache-dir", cache, "--out", str(tmp_path / "o")]
+    assert main(["sumo-eval", "--checkpoint", str(garbage), *common]) == 2
+    assert f"cannot use checkpoint {garbage}" in capsys.readouterr().err
+    assert main(["sumo-eval", "--checkpoint", str(tmp_path / "missing"), *common]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    # another observation layout: the trainer's check, reported by sumo-eval
+    payload = serialization.msgpack_restore((smoke_checkpoint / "policy.msgpack").read_bytes())
+    meta = json.loads(payload["meta"])
+    meta["obs_layout"], meta["obs_dim"] = "an-older-layout-40", 40
+    payload["meta"] = json.dumps(meta)
+    other = tmp_path / "other_layout.msgpack"
+    other.write_bytes(serialization.msgpack_serialize(payload))
+    assert main(["sumo-eval", "--checkpoint", str(other), *common]) == 2
+    assert "observation layout 'an-older-layout-40'" in capsys.readouterr().err
+    # another method: a checkpoint is scored as what it was trained for
+    assert main(["sumo-eval", "--checkpoint", str(smoke_checkpoint), "--set", "env.method=baseline1", *common]) == 2
+    assert "holds a 'zmerge' policy" in capsys.readouterr().err
+    assert main(["sumo-eval", "--checkpoint", str(smoke_checkpoint), "--config", str(DEFAULT_CONFIG), *common]) == 2
+    assert "a checkpoint carries its own config" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
+def test_ray_backend_without_ray_says_what_to_install(tmp_path, cache, capsys):
+    rc = main(["sumo-eval", "--policy", "keep", "--config", str(DEFAULT_CONFIG), "--seeds", "1", "--duration", "1",
+               "--backend", "ray", "--cache-dir", cache, "--out", str(tmp_path / "o"), *SMALL])
+    assert rc == 2 and "pip install -e '.[ray]'" in capsys.readouterr().err

@@ -105,20 +105,19 @@ def cmd_eval(args) -> int:
     import jax
 
     from zmerge_jax import config as config_mod
+    from zmerge_jax.rollout import policy_rollout
     from zmerge_jax.training.checkpoint import load_policy
     from zmerge_jax.training.loop import beats, evaluate_references, flat_summary
     from zmerge_jax.training.train import Trainer
 
-    cfg, _ = load_policy(args.checkpoint)  # the run's configuration (the policy is loaded below, packed)
+    cfg, policy = load_policy(args.checkpoint)  # the run's configuration; the policy acts for every agent
     t = cfg.train
     train_over = dict(eval_envs=args.episodes or t.eval_envs, eval_steps=args.steps or t.eval_steps,
                       eval_seed=t.eval_seed if args.seed is None else args.seed,
                       eval_penetration_rate=t.eval_penetration_rate if args.pr is None else args.pr)
     cfg = config_mod.replace(cfg, train=train_over)
     trainer = Trainer(cfg)
-    _, policy = load_policy(args.checkpoint, capacity=math.ceil(t.max_agent_share * trainer.num_slots))
     key = jax.random.PRNGKey(cfg.train.eval_seed)
-    from zmerge_jax.rollout import policy_rollout
     series = jax.jit(lambda k: policy_rollout(trainer.env, policy, trainer.eval_params, cfg.train.eval_envs,
                                               cfg.train.eval_steps, k))(key)
     results = {"learned": flat_summary(jax.device_get(series), cfg.train.eval_envs, cfg.train.eval_steps,

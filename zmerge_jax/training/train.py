@@ -77,7 +77,7 @@ def pack_agents(agents, capacity: int):
 def act_packed(agent_fn, obs, agents, capacity: int, limits):
     """Run ``agent_fn(obs_rows) -> (kind, x)`` on the packed agents; every other slot keeps.
 
-    Returns (HybridAction of agents' shape, (idx, valid, obs_rows, kind_rows, x_rows)).
+    Returns (HybridAction of agents' shape, (row of each packed entry, valid, obs_rows, kind_rows, x_rows)).
     """
     n_flat = agents.size
     idx, valid = pack_agents(agents, capacity)
@@ -202,10 +202,10 @@ class Trainer:
         return jax.lax.scan(self.train_step, ts, None, length=self.cfg.train.chunk_steps)
 
     # ----------------------------------------------------------------------------------------------
-    def policy(self, learner: Learner, capacity: int | None = None):
-        """The greedy policy of ``learner`` as a ``Policy`` of one environment (``agents.reference``)."""
-        return greedy_policy(self.agent, learner.actor, learner.q, self.env.limits,
-                             capacity or math.ceil(self.cfg.train.max_agent_share * self.num_slots))
+    def policy(self, learner: Learner):
+        """The greedy policy of ``learner`` as a ``Policy`` of one environment (``agents.reference``), acting for
+        every agent (no packing limit: an evaluation never falls back to keep)."""
+        return greedy_policy(self.agent, learner.actor, learner.q, self.env.limits, self.num_slots)
 
     def _evaluate(self, learner: Learner, key):
         """The greedy policy on ``eval_envs`` fresh roads at the evaluation penetration rate for ``eval_steps``

@@ -1,13 +1,15 @@
 """The PettingZoo ParallelEnv face of the SUMO twin: PettingZoo's own API test, and the twin's numbers."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
-pytest.importorskip("pettingzoo", reason="needs the pettingzoo extra: pip install -e '.[pettingzoo]'")
 
-from tests.conftest import DEFAULT_CONFIG  # noqa: E402
+from tests.conftest import DEFAULT_CONFIG, ROOT  # noqa: E402
 from zmerge_jax.config import load_config  # noqa: E402
 from sumo_validate.pettingzoo_env import parallel_env  # noqa: E402
 from sumo_validate.settings import SumoSettings  # noqa: E402
@@ -15,6 +17,7 @@ from sumo_validate.settings import SumoSettings  # noqa: E402
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
+    pytest.importorskip("pettingzoo", reason="needs the pettingzoo extra: pip install -e '.[pettingzoo]'")
     cfg = load_config(DEFAULT_CONFIG, ["traffic.max_vehicles=64"])
     e = parallel_env(cfg, SumoSettings(cache_dir=str(tmp_path_factory.mktemp("sumo_cache"))), duration=8.0)
     yield e
@@ -46,3 +49,12 @@ def test_agents_observations_and_rewards_are_the_twins(env):
     assert env.agents == [] and any(truncations.values())
     assert all(truncations[a] for a in truncations if not terminations[a])
     assert len(env.possible_agents) > 5 and total_reward < 0.0  # the paper's reward terms are penalties
+
+
+def test_missing_pettingzoo_names_the_extra():
+    code = ("import sys; sys.modules['pettingzoo'] = None\n"
+            "from zmerge_jax.config import load_config\n"
+            "from sumo_validate.pettingzoo_env import parallel_env\n"
+            "parallel_env(load_config('configs/default.yaml'))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "pip install -e '.[pettingzoo]'" in done.stderr

@@ -72,3 +72,18 @@ def test_neighbours_match_brute_force():
                 assert int(lead.slot[i]) == exp_lead
                 if target_offset != 0:
                     assert int(foll.slot[i]) == exp_foll
+
+
+def test_unrolled_threefry_gives_the_same_bits():
+    """zmerge_jax._cpu_rng swaps the CPU lowering of Threefry for the fused one: the bits must not change."""
+    from zmerge_jax import _cpu_rng
+    from jax._src.random import threefry2x32 as tf
+    assert _cpu_rng.UNROLLED_THREEFRY
+    k1, k2 = np.uint32(0x12345678), np.uint32(0x9ABCDEF0)
+    x1 = jnp.arange(257, dtype=jnp.uint32)
+    x2 = x1 * np.uint32(2654435761)
+    rolled = jax.jit(lambda a, b: tf._threefry2x32_lowering(k1, k2, a, b, use_rolled_loops=True))(x1, x2)
+    registered = jax.jit(lambda a, b: tf.threefry2x32_p.bind(jnp.broadcast_to(k1, a.shape), jnp.broadcast_to(k2, a.shape),
+                                                             a, b))(x1, x2)
+    np.testing.assert_array_equal(np.asarray(rolled[0]), np.asarray(registered[0]))
+    np.testing.assert_array_equal(np.asarray(rolled[1]), np.asarray(registered[1]))

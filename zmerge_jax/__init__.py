@@ -1,4 +1,5 @@
 """zmerge_jax: a JAX-native vectorised on-ramp merging simulator (the Z-Merge scenario)."""
+from zmerge_jax import _cpu_rng  # noqa: F401  (fused Threefry on the CPU, same bits; before any tracing)
 from zmerge_jax.config import Config, ConfigError, load_config
 from zmerge_jax.simulator import Simulator
 from zmerge_jax.types import SimParams, SimState, VehicleControl, make_params

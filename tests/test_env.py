@@ -610,3 +610,22 @@ def test_random_rollout_300_steps_stays_finite(zm):
     chex.assert_tree_all_finite((obs_t, rew_t))
     assert int(np.asarray(trunc_t).sum()) == 300 // EPISODE
     assert float(np.abs(np.asarray(rew_t)).sum()) > 0.0
+
+
+@pytest.mark.parametrize("method", ["baseline1", "zmerge"])
+def test_random_policy_is_uniform_over_allowed_actions(envs, method):
+    b = envs(method)
+    slots = 20_000
+    agents = jnp.arange(slots) % 4 != 0                  # every 4th slot is no agent: it keeps
+    state = type("S", (), {"agents": agents})()
+    a = random_policy(b.env)(jax.random.PRNGKey(7), jnp.zeros((slots, OBS_DIM)), state, b.params)
+    kind, accel, gap = (np.asarray(t) for t in a)
+    agents = np.asarray(agents)
+    np.testing.assert_array_equal(kind[~agents], KEEP)
+    allowed = sorted(b.env.spec.actions)
+    counts = np.array([np.sum(kind[agents] == k) for k in allowed])
+    assert counts.sum() == agents.sum()                  # only allowed kinds
+    np.testing.assert_allclose(counts / agents.sum(), 1.0 / len(allowed), atol=0.015)
+    lim = b.env.limits
+    assert lim.accel_min <= accel.min() and accel.max() <= lim.accel_max and np.std(accel) > 1.5
+    assert lim.gap_min <= gap.min() and gap.max() <= lim.gap_max

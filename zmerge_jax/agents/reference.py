@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from zmerge_jax.actions import HybridAction
 from zmerge_jax.dynamics.lane_change import is_safe
 from zmerge_jax.env import EnvState, MergeEnv
-from zmerge_jax.methods import KEEP, LEFT, NUM_ACTIONS
+from zmerge_jax.methods import KEEP, LEFT
 from zmerge_jax.types import SimParams
 
 Policy = Callable[[jax.Array, jax.Array, EnvState, SimParams], HybridAction]
@@ -34,16 +34,24 @@ def keep_policy(env: MergeEnv) -> Policy:
 
 
 def random_policy(env: MergeEnv) -> Policy:
-    """Uniform over the method's allowed actions, uniform parameters."""
+    """Uniform over the method's allowed actions (KEEP for non-agents), uniform parameters.
+
+    One draw of three uniforms per slot (kind, accel, gap): the kind is the allowed action at
+    ``floor(u * number allowed)``, the parameters are ``min + u (max - min)``.
+    """
+    allowed = tuple(sorted(env.spec.actions))  # static: the method's discrete actions
+
     def policy(key, obs, state, params):
         n = obs.shape[0]
-        k_kind, k_acc, k_gap = jax.random.split(key, 3)
-        logits = jnp.where(env.action_mask(state), 0.0, -jnp.inf)
-        logits = jnp.where(state.agents[:, None], logits, jnp.where(jnp.arange(NUM_ACTIONS) == KEEP, 0.0, -jnp.inf))
         lim = env.limits
-        return HybridAction(kind=jax.random.categorical(k_kind, logits).astype(jnp.int32),
-                            accel=jax.random.uniform(k_acc, (n,), minval=lim.accel_min, maxval=lim.accel_max),
-                            gap=jax.random.uniform(k_gap, (n,), minval=lim.gap_min, maxval=lim.gap_max))
+        u_kind, u_acc, u_gap = jax.random.uniform(key, (3, n))
+        pick = jnp.minimum((u_kind * len(allowed)).astype(jnp.int32), len(allowed) - 1)
+        kind = jnp.full((n,), allowed[0], jnp.int32)
+        for i, k in enumerate(allowed[1:], start=1):
+            kind = jnp.where(pick == i, k, kind)
+        return HybridAction(kind=jnp.where(state.agents, kind, KEEP).astype(jnp.int32),
+                            accel=lim.accel_min + u_acc * (lim.accel_max - lim.accel_min),
+                            gap=lim.gap_min + u_gap * (lim.gap_max - lim.gap_min))
     return policy
 
 

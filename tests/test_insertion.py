@@ -44,3 +44,14 @@ def test_arrivals_are_poisson_and_wait_in_a_backlog(small, quiet_params):
     assert inserted + int(state.backlog[0]) == arrivals
     lanes = np.asarray(state.vehicles.lane)[np.asarray(state.vehicles.active)]
     assert (lanes <= 1).all()  # ramp vehicles only (some merged)
+
+
+def test_poisson_arrivals_equal_jax_random_poisson():
+    """insertion.poisson runs only Knuth's sampler where JAX would select it: the same draws, any rate."""
+    from zmerge_jax.dynamics.insertion import poisson
+    keys = jax.random.split(jax.random.PRNGKey(0), 500)
+    for lam in ([0.025, 0.1, 0.1], [0.0, 3.0, 9.99], [12.0, 0.5, 50.0], [np.nan, 1.0, 0.0]):
+        lam = jnp.asarray(lam, jnp.float32)
+        ours = jax.jit(jax.vmap(poisson, in_axes=(0, None)))(keys, lam)
+        ref = jax.vmap(lambda k: jax.random.poisson(k, lam, lam.shape).astype(jnp.int32))(keys)
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(ref))

@@ -45,8 +45,37 @@ def insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):
         v_new = jnp.where(done | secure, v, v2)
         return v_new, done | secure | settled
 
-    v, _ = jax.lax.fori_loop(0, INSERTION_ITERATIONS, body, (jnp.broadcast_to(v0, gap.shape), ~has_tail))
+    # Unrolled: the iterations fuse into a few kernels instead of a loop of small ones (same arithmetic).
+    v, _ = jax.lax.fori_loop(0, INSERTION_ITERATIONS, body, (jnp.broadcast_to(v0, gap.shape), ~has_tail), unroll=True)
     return jnp.where(has_tail, v, v0)
+
+
+POISSON_KNUTH_MAX_RATE = 10.0  # jax.random.poisson draws by Knuth's method below this rate, by rejection above
+
+
+def _poisson_knuth(key, lam):
+    """Knuth's Poisson sampler exactly as ``jax.random.poisson`` runs it for rates below 10 (same bits)."""
+    def body(carry):
+        i, k, rng, log_prod = carry
+        rng, sub = jax.random.split(rng)
+        k = jnp.where(log_prod > -lam, k + 1, k)
+        return i + 1, k, rng, log_prod + jnp.log(jax.random.uniform(sub, lam.shape, jnp.float32))
+
+    def cond(carry):
+        return jnp.any(carry[3] > -lam)
+
+    init = (0, jnp.zeros(lam.shape, jnp.int32), key, jnp.zeros(lam.shape, jnp.float32))
+    return jnp.where(lam == 0, 0, jax.lax.while_loop(cond, body, init)[1] - 1)
+
+
+def poisson(key, lam):
+    """(L,) int32 Poisson(lam) draws, the same values as ``jax.random.poisson(key, lam)``.
+
+    ``jax.random.poisson`` runs its rejection sampler beside Knuth's and selects; arrival rates per step
+    are far below 10, so this runs Knuth's alone and falls back to JAX's sampler only when a rate is not.
+    """
+    return jax.lax.cond(jnp.all(lam < POISSON_KNUTH_MAX_RATE), _poisson_knuth,
+                        lambda k, r: jax.random.poisson(k, r, r.shape).astype(jnp.int32), key, lam)
 
 
 def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, backlog, next_id, step,
@@ -56,8 +85,7 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     n = veh.x.shape[-1]
     lanes = jnp.arange(num_lanes, dtype=jnp.int32)
     flow = jnp.where(lanes == 0, traffic.ramp_flow, traffic.mainline_flow)
-    arrivals = jax.random.poisson(key_arrive, flow / SECONDS_PER_HOUR * params.sim.step_length, (num_lanes,))
-    arrivals = arrivals.astype(jnp.int32)
+    arrivals = poisson(key_arrive, flow / SECONDS_PER_HOUR * params.sim.step_length)
     backlog = backlog + arrivals
 
     front = lane_start(road, lanes) + d.length  # (L,) front bumper of an inserted vehicle

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.gather import scatter_min, take
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
 from zmerge_jax.dynamics.neighbours import (INACTIVE_KEY, KeyLayout, Neighbour, compact, find_neighbours,
@@ -109,10 +110,10 @@ class Simulator:
         l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, lane + 1, left_ok)
 
         def gap_to(nb):
-            return veh.x[jnp.maximum(nb.slot, 0)] - d.length - x
+            return take(veh.x, jnp.maximum(nb.slot, 0)) - d.length - x
 
         def speed_of(nb):
-            return veh.v[jnp.maximum(nb.slot, 0)]
+            return take(veh.v, jnp.maximum(nb.slot, 0))
 
         v_follow = idm.follow_speed(d, v, gap_to(lead), speed_of(lead), lead.exists, v0, veh.min_gap, dt, free)
         v_stop = jnp.where(lane == 0, idm.stop_speed(d, v, road.accel_lane_end - x, v0, dt, free), jnp.inf)
@@ -132,10 +133,11 @@ class Simulator:
         # lc_cooperative x its comfortable deceleration.
         f = jnp.maximum(l_foll.slot, 0)
         asks = veh.merge_blocked & (lane == 0) & l_foll.exists & (d.lc_cooperative > 0)
-        gap_f = x - d.length - veh.x[f] - d.lc_cooperative_margin
-        v_yield = idm.follow_speed(d, veh.v[f], gap_f, v, True, v0, veh.min_gap[f], dt, free[f])
-        v_yield = jnp.maximum(v_yield, veh.v[f] - d.lc_cooperative * d.decel * dt)
-        v_coop = jnp.full((self.num_slots,), jnp.inf).at[jnp.where(asks, f, self.num_slots)].min(v_yield, mode="drop")
+        v_f = take(veh.v, f)
+        gap_f = x - d.length - take(veh.x, f) - d.lc_cooperative_margin
+        v_yield = idm.follow_speed(d, v_f, gap_f, v, True, v0, take(veh.min_gap, f), dt, take(free, f))
+        v_yield = jnp.maximum(v_yield, v_f - d.lc_cooperative * d.decel * dt)
+        v_coop = scatter_min(jnp.full((self.num_slots,), jnp.inf), jnp.where(asks, f, self.num_slots), v_yield)
         v_advice = jnp.minimum(v_advice, v_coop)
 
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
@@ -151,8 +153,8 @@ class Simulator:
         """
         length, factor = params.driver.length, params.sim.collision_min_gap_factor
         li, fi = jnp.maximum(leader.slot, 0), jnp.maximum(follower.slot, 0)
-        hit_ahead = leader.exists & (veh.x[li] - length - veh.x < factor * veh.min_gap)
-        hit_behind = follower.exists & (veh.x - length - veh.x[fi] < factor * veh.min_gap[fi])
+        hit_ahead = leader.exists & (take(veh.x, li) - length - veh.x < factor * veh.min_gap)
+        hit_behind = follower.exists & (veh.x - length - take(veh.x, fi) < factor * take(veh.min_gap, fi))
         return veh.active & (hit_ahead | hit_behind)
 
     # ----------------------------------------------------------------------------------------------
@@ -172,7 +174,7 @@ class Simulator:
         accel = jnp.where(veh.active, (v_next - veh.v) / dt, 0.0)
         veh = veh.replace(x=x_next, v=v_next, accel=accel)
         # Order within a lane survives movement except where vehicles overlap (a collision).
-        moved_keys = layout.keys(veh.active, veh.lane, veh.x)[layout.slot(state.sorted_keys)]
+        moved_keys = take(layout.keys(veh.active, veh.lane, veh.x), layout.slot(state.sorted_keys))
         moved_keys = jnp.where(state.sorted_keys == INACTIVE_KEY, state.sorted_keys, moved_keys)
         collided_move = self.detect_collisions(params, veh, leader, follower)
         dead_end = veh.active & (veh.lane == 0) & (veh.x > road.accel_lane_end)
@@ -183,7 +185,7 @@ class Simulator:
         newly_stopped = stopped & ~veh.stopped  # a ramp vehicle that stops has failed; counted once, now
         gone = collided_move | exited
         veh = veh.replace(active=veh.active & ~gone, stopped=stopped)
-        keys = compact(moved_keys, ~gone[layout.slot(moved_keys)] & (layout.lane(moved_keys) < self.num_lanes))
+        keys = compact(moved_keys, ~take(gone, layout.slot(moved_keys)) & (layout.lane(moved_keys) < self.num_lanes))
 
         # 2. Lane changes (once, after movement).
         lc = lane_changes(params, layout, veh, keys, control)
@@ -203,7 +205,7 @@ class Simulator:
         keys = sort_keys(layout, veh.active, veh.lane, veh.x)
         collided_lc = self.detect_collisions(params, veh, *own_lane_neighbours(layout, keys))
         veh = veh.replace(active=veh.active & ~collided_lc)
-        keys = compact(keys, ~collided_lc[layout.slot(keys)] & (layout.lane(keys) < self.num_lanes))
+        keys = compact(keys, ~take(collided_lc, layout.slot(keys)) & (layout.lane(keys) < self.num_lanes))
 
         collided = collided_move | collided_lc
         merge_success = merged & ~veh.stopped & ~collided_lc

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.gather import scatter_max, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, find_neighbours, own_lane_neighbours
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
@@ -39,7 +40,7 @@ class LaneChangeResult(NamedTuple):
 
 
 def _take(values, nb: Neighbour, fill):
-    return jnp.where(nb.exists, values[jnp.maximum(nb.slot, 0)], fill)
+    return jnp.where(nb.exists, take(values, jnp.maximum(nb.slot, 0)), fill)
 
 
 def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour, free=None):
@@ -134,8 +135,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
                               jnp.where(r_lead.exists, r_lead.slot, n))
     gap_id = jnp.where(direction != 0, (lane + direction) * (n + 1) + target_leader, num_lanes * (n + 1))
     rank = layout.pack(jnp.zeros_like(lane), x, slots)  # downstream first; ties by slot
-    best = jnp.full((num_lanes * (n + 1) + 1,), -1, jnp.int32).at[gap_id].max(jnp.where(direction != 0, rank, -1))
-    direction = jnp.where(best[gap_id] == rank, direction, 0)
+    best = scatter_max(jnp.full((num_lanes * (n + 1) + 1,), -1, jnp.int32), gap_id, jnp.where(direction != 0, rank, -1))
+    direction = jnp.where(take(best, gap_id) == rank, direction, 0)
 
     # --- controlled vehicles -------------------------------------------------------------------
     req = jnp.clip(control.lane_change, -1, 1)

@@ -14,6 +14,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from zmerge_jax.dynamics.gather import scatter_set, take
+
 X_SCALE = 256.0  # quantisation steps per metre
 INACTIVE_KEY = 2 ** 31 - 1  # an empty slot; its lane field is >= num_lanes
 
@@ -66,6 +68,18 @@ class Neighbour(NamedTuple):
     exists: jax.Array  # (Q,) bool
 
 
+def count_at_most(sorted_keys, query):
+    """Number of ``sorted_keys`` <= ``query`` (``jnp.searchsorted(..., side="right")``), by a branchless binary search."""
+    n = sorted_keys.shape[-1]
+    pos = jnp.zeros(jnp.shape(query), jnp.int32)
+    step = 1 << (n.bit_length() - 1)  # the largest power of two <= n; the steps sum to at least n
+    while step:
+        cand = jnp.minimum(pos + step, n)
+        pos = jnp.where(take(sorted_keys, cand - 1) <= query, cand, pos)
+        step >>= 1
+    return pos
+
+
 def find_neighbours(layout: KeyLayout, sorted_keys, x, self_slot, target_lane, valid):
     """Leader (first vehicle ahead) and follower (first behind) of position ``x`` in ``target_lane``.
 
@@ -76,14 +90,14 @@ def find_neighbours(layout: KeyLayout, sorted_keys, x, self_slot, target_lane, v
     target = jnp.clip(target_lane, 0, layout.num_lanes - 1)
     # Query: the largest key at this (lane, xq); everything at or behind x sorts before it.
     query = layout.pack(target, x, jnp.full_like(self_slot, 2 ** layout.slot_bits - 1))
-    pos = jnp.searchsorted(sorted_keys, query, side="right", method="scan_unrolled")
-    lead_key = sorted_keys[jnp.clip(pos, 0, n - 1)]
+    pos = count_at_most(sorted_keys, query)
+    lead_key = take(sorted_keys, jnp.minimum(pos, n - 1))
     lead_ok = valid & (pos < n) & (layout.lane(lead_key) == target)
     # Follower: the entry before the query, skipping self.
-    f1 = sorted_keys[jnp.clip(pos - 1, 0, n - 1)]
+    f1 = take(sorted_keys, jnp.maximum(pos - 1, 0))
     f1_is_self = layout.slot(f1) == self_slot
     fpos = jnp.where(f1_is_self, pos - 2, pos - 1)
-    f_key = sorted_keys[jnp.clip(fpos, 0, n - 1)]
+    f_key = take(sorted_keys, jnp.maximum(fpos, 0))
     foll_ok = valid & (fpos >= 0) & (layout.lane(f_key) == target)
     leader = Neighbour(jnp.where(lead_ok, layout.slot(lead_key), -1), lead_ok)
     follower = Neighbour(jnp.where(foll_ok, layout.slot(f_key), -1), foll_ok)
@@ -100,7 +114,7 @@ def compact(sorted_keys, keep):
     pos = jnp.where(keep, kept, n - 1)
     out = jnp.full_like(sorted_keys, INACTIVE_KEY)
     # Dropped entries all write INACTIVE_KEY to the last position; kept ones to their rank.
-    return out.at[pos].set(jnp.where(keep, sorted_keys, INACTIVE_KEY), mode="drop")
+    return scatter_set(out, pos, jnp.where(keep, sorted_keys, INACTIVE_KEY))
 
 
 def own_lane_neighbours(layout: KeyLayout, sorted_keys):
@@ -117,6 +131,6 @@ def own_lane_neighbours(layout: KeyLayout, sorted_keys):
     lead_sorted = jnp.where(same_next, jnp.roll(slot, -1), -1)
     foll_sorted = jnp.where(same_prev, jnp.roll(slot, 1), -1)
     target = jnp.where(valid, slot, n)
-    both = jnp.full((n, 2), -1, jnp.int32).at[target].set(jnp.stack([lead_sorted, foll_sorted], -1), mode="drop")
+    both = scatter_set(jnp.full((n, 2), -1, jnp.int32), target, jnp.stack([lead_sorted, foll_sorted], -1))
     leader, follower = both[:, 0], both[:, 1]
     return Neighbour(leader, leader >= 0), Neighbour(follower, follower >= 0)

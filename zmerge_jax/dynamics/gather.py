@@ -1,0 +1,78 @@
+"""Gathers and scatters along the slot axis that stay cheap under ``vmap`` on the CPU.
+
+``vmap`` turns ``values[index]`` into a gather with batching dimensions, which XLA's CPU backend
+rewrites into an explicit (batch, index) pair per element: an extra concatenation kernel and a
+two-dimensional gather for every gathered field. Here the batched rule instead flattens the batch
+into the slot axis and gathers with ``index + batch * num_slots``: the offset fuses into the index
+computation and the gather is one-dimensional. The values are the same; only the compiled code
+differs. Nested ``vmap`` (environments x parameters) applies the rule once per level.
+
+Indices must be in bounds (``0 <= index < values.shape[0]``); callers clamp missing neighbours
+(-1) to 0 and mask the result.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def _batch_offsets(axis_size: int, n: int, ndim: int):
+    """(B, 1, ..., 1) offsets b * n to flatten a batch of length-n axes."""
+    return (jnp.arange(axis_size, dtype=jnp.int32) * n).reshape((axis_size,) + (1,) * (ndim - 1))
+
+
+@jax.custom_batching.custom_vmap
+def take(values, index):
+    """``values[index]`` along axis 0 (``index`` any shape of int32, in bounds)."""
+    return values.at[index].get(mode="promise_in_bounds")
+
+
+@take.def_vmap
+def _take_vmap(axis_size, in_batched, values, index):
+    values_batched, index_batched = in_batched
+    if not values_batched:
+        return take(values, index), True  # one table for the whole batch: a plain gather
+    if not index_batched:
+        index = jnp.broadcast_to(index, (axis_size,) + jnp.shape(index))
+    n = values.shape[1]
+    flat = values.reshape((axis_size * n,) + values.shape[2:])
+    index = index.astype(jnp.int32) + _batch_offsets(axis_size, n, index.ndim)
+    return take(flat, index), True
+
+
+def _scatter(op: str):
+    """``values.at[index].<op>(updates, mode="drop")`` along axis 0, with the same flattened batching.
+
+    ``index`` may be out of bounds (``>= values.shape[0]``): those updates are dropped.
+    """
+    def apply(values, index, updates):
+        return getattr(values.at[index], op)(updates, mode="drop")
+
+    @jax.custom_batching.custom_vmap
+    def scatter(values, index, updates):
+        return apply(values, index, updates)
+
+    @scatter.def_vmap
+    def _scatter_vmap(axis_size, in_batched, values, index, updates):
+        values_batched, index_batched, updates_batched = in_batched
+        if not values_batched:
+            values = jnp.broadcast_to(values, (axis_size,) + values.shape)
+        if not index_batched:
+            index = jnp.broadcast_to(index, (axis_size,) + jnp.shape(index))
+        if not updates_batched:
+            updates = jnp.broadcast_to(updates, (axis_size,) + jnp.shape(updates))
+        n = values.shape[1]
+        index = index.astype(jnp.int32)
+        # Out-of-range entries go to index -1 of the flat array after offsetting: map them past its end.
+        flat_index = jnp.where((index >= 0) & (index < n), index + _batch_offsets(axis_size, n, index.ndim),
+                               axis_size * n)
+        flat = values.reshape((axis_size * n,) + values.shape[2:])
+        out = scatter(flat, flat_index, updates)
+        return out.reshape(values.shape), True
+
+    return scatter
+
+
+scatter_set = _scatter("set")
+scatter_min = _scatter("min")
+scatter_max = _scatter("max")

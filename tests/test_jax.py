@@ -87,3 +87,31 @@ def test_unrolled_threefry_gives_the_same_bits():
                                                              a, b))(x1, x2)
     np.testing.assert_array_equal(np.asarray(rolled[0]), np.asarray(registered[0]))
     np.testing.assert_array_equal(np.asarray(rolled[1]), np.asarray(registered[1]))
+
+
+def test_flat_gathers_and_scatters_equal_plain_indexing_under_vmap():
+    """dynamics.gather: the flattened batching rules give what plain indexing gives, batched or not, nested."""
+    from zmerge_jax.dynamics.gather import scatter_max, scatter_min, scatter_set, take
+    rng = np.random.default_rng(1)
+    b1, b2, n = 3, 4, 16
+    vals = jnp.asarray(rng.normal(size=(b1, b2, n)), jnp.float32)
+    rows = jnp.asarray(rng.normal(size=(b1, b2, n, 2)), jnp.float32)
+    idx = jnp.asarray(rng.integers(0, n, (b1, b2, n)), jnp.int32)
+    # A permutation with some entries >= n (dropped): no two updates of one target, so "set" is deterministic.
+    perm = np.argsort(rng.random((b1, b2, n)), axis=-1)
+    drop_idx = jnp.asarray(np.where(rng.random((b1, b2, n)) < 0.3, n + 2, perm), jnp.int32)
+    upd = jnp.asarray(rng.normal(size=(b1, b2, n)), jnp.float32)
+
+    def twice(f, axes):
+        return jax.jit(jax.vmap(jax.vmap(f, in_axes=axes), in_axes=axes))
+
+    np.testing.assert_array_equal(twice(take, (0, 0))(vals, idx), jax.vmap(jax.vmap(lambda v, i: v[i]))(vals, idx))
+    np.testing.assert_array_equal(twice(take, (0, 0))(rows, idx), jax.vmap(jax.vmap(lambda v, i: v[i]))(rows, idx))
+    np.testing.assert_array_equal(twice(take, (None, 0))(vals[0, 0], idx), vals[0, 0][idx])
+    np.testing.assert_array_equal(twice(take, (0, None))(vals, idx[0, 0]), vals[:, :, idx[0, 0]])
+    for ours, op in ((scatter_set, "set"), (scatter_min, "min"), (scatter_max, "max")):
+        plain = jax.vmap(jax.vmap(lambda v, i, u: getattr(v.at[i], op)(u, mode="drop")))
+        np.testing.assert_array_equal(twice(ours, (0, 0, 0))(vals, drop_idx, upd), plain(vals, drop_idx, upd))
+        np.testing.assert_array_equal(twice(ours, (None, 0, None))(vals[0, 0], drop_idx, upd[0, 0]),
+                                      plain(jnp.broadcast_to(vals[0, 0], vals.shape), drop_idx,
+                                            jnp.broadcast_to(upd[0, 0], upd.shape)))

@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from zmerge_jax.dynamics.gather import take
 from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours
 from zmerge_jax.methods import ACCELERATE, GAP, KEEP, LEFT, RIGHT, MethodSpec
 from zmerge_jax.road import lanes_adjacent
@@ -67,8 +68,8 @@ def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
         foll = jax.tree.map(lambda a, b: jnp.where(left, a, b), l_foll, r_foll)
         check = agents & wants_lc & exists
         lead, foll = lead._replace(exists=lead.exists & check), foll._replace(exists=foll.exists & check)
-    lead_back = veh.x[jnp.maximum(lead.slot, 0)] - d.length
-    foll_front = veh.x[jnp.maximum(foll.slot, 0)]
+    lead_back = take(veh.x, jnp.maximum(lead.slot, 0)) - d.length
+    foll_front = take(veh.x, jnp.maximum(foll.slot, 0))
     occupied = (lead.exists & (lead_back < veh.x)) | (foll.exists & (foll_front > veh.x - d.length))
     bad_allowed = agents & ~allowed
     bad_lane = agents & allowed & wants_lc & ~exists

@@ -28,6 +28,7 @@ from zmerge_jax.metrics import queue_lengths
 from zmerge_jax.rewards import RewardInputs, compute_reward
 from zmerge_jax.simulator import Simulator
 from zmerge_jax.types import SimParams, SimState, VehicleState, make_params
+from zmerge_jax.dynamics.gather import take
 from zmerge_jax.dynamics.neighbours import Neighbour
 from zmerge_jax.v2x import OBS_DIM, V2XChannel, neighbour_slots, observe, rsu_numbers
 
@@ -151,8 +152,8 @@ class MergeEnv:
         veh = sim_state.vehicles
         d = params.driver
         li, fi = jnp.maximum(lead.slot, 0), jnp.maximum(foll.slot, 0)
-        leader_gap = veh.x[li] - d.length - veh.x
-        follower_gap = veh.x - d.length - veh.x[fi]
+        leader_gap = take(veh.x, li) - d.length - veh.x
+        follower_gap = veh.x - d.length - take(veh.x, fi)
         changed = events.lane_change != 0
         lateral = jnp.minimum(jnp.where(lead.exists, leader_gap, jnp.inf), jnp.where(foll.exists, follower_gap, jnp.inf))
         n_active = jnp.sum(veh.active)
@@ -161,7 +162,7 @@ class MergeEnv:
         q_acc, q_pre, _ = queue_lengths(params, veh, self.sim.num_lanes)
         inputs = RewardInputs(
             v=veh.v, accel=veh.accel, x=veh.x, lane=veh.lane, collided=events.collided, changed_lane=changed,
-            leader_gap=leader_gap, leader_speed=veh.v[li], has_leader=lead.exists,
+            leader_gap=leader_gap, leader_speed=take(veh.v, li), has_leader=lead.exists,
             lateral_gap=jnp.where(changed, lateral, jnp.inf), mean_speed=mean_speed,
             queue_premerge=q_pre.astype(jnp.float32), queue_accel=q_acc.astype(jnp.float32))
         return compute_reward(params.reward, params.road, inputs)

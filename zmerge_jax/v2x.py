@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
+from zmerge_jax.dynamics.gather import take
 from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours, own_lane_neighbours
 from zmerge_jax.metrics import queue_lengths
 from zmerge_jax.types import SimParams, VehicleState
@@ -33,6 +35,9 @@ NUM_NEIGHBOUR_FEATURES = 5
 RSU_SLICE = slice(0, NUM_RSU)
 EGO_SLICE = slice(NUM_RSU, NUM_RSU + NUM_EGO)
 NEIGHBOUR_ORDER = ("leader", "follower", "left_leader", "left_follower", "right_leader", "right_follower")
+# What a missing neighbour reads, per NEIGHBOUR_ORDER entry: lane -1, distance +1 (leaders) / -1 (followers).
+MISSING_NEIGHBOUR = np.array([[0.0, 0.0, -1.0, 0.0, 1.0 if k % 2 == 0 else -1.0] for k in range(NUM_NEIGHBOURS)],
+                             np.float32)
 
 
 def _zone_stats(params: SimParams, veh: VehicleState, in_zone, zone_length, lanes):
@@ -102,16 +107,15 @@ def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     feats = _vehicle_features(params, veh, num_lanes)  # (N, 4)
     in_range = veh.active & (jnp.abs(veh.x - params.road.merge_start) <= params.v2x.v2x_range)
     rsu = jnp.where(in_range[:, None] & rsu_visible, rsu, 0.0)
-    blocks = [rsu, feats]
-    for k, nb in enumerate(neighbours):
-        j = jnp.maximum(nb.slot, 0)
-        dx = veh.x[j] - veh.x
-        present = nb.exists & (jnp.abs(dx) <= params.v2x.v2v_range)
-        sign = 1.0 if k % 2 == 0 else -1.0  # leaders ahead, followers behind
-        missing = jnp.array([0.0, 0.0, -1.0, 0.0, sign], jnp.float32)
-        block = jnp.concatenate([feats[j], (dx / params.v2x.v2v_range)[:, None]], axis=-1)
-        blocks.append(jnp.where(present[:, None], block, missing))
-    obs = jnp.concatenate(blocks, axis=-1)
+    # The six neighbours' rows of (features, x) in one gather: (N, 6, 5).
+    slots = jnp.stack([jnp.maximum(nb.slot, 0) for nb in neighbours], axis=-1)
+    rows = take(jnp.concatenate([feats, veh.x[:, None]], axis=-1), slots)
+    dx = rows[..., 4] - veh.x[:, None]
+    exists = jnp.stack([nb.exists for nb in neighbours], axis=-1)
+    present = exists & (jnp.abs(dx) <= params.v2x.v2v_range)
+    block = jnp.concatenate([rows[..., :4], (dx / params.v2x.v2v_range)[..., None]], axis=-1)
+    block = jnp.where(present[..., None], block, MISSING_NEIGHBOUR)
+    obs = jnp.concatenate([rsu, feats, block.reshape(block.shape[0], -1)], axis=-1)
     return jnp.where(veh.active[:, None], obs, 0.0)
 
 

@@ -18,8 +18,8 @@ from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.gather import scatter_min, take
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
-from zmerge_jax.dynamics.neighbours import (INACTIVE_KEY, KeyLayout, Neighbour, compact, find_neighbours,
-                                            own_lane_neighbours, sort_keys)
+from zmerge_jax.dynamics.neighbours import (INACTIVE_KEY, KeyLayout, Neighbour, compact, lane_neighbours,
+                                            own_lane_neighbours, restrict, sort_keys)
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents, VehicleControl, VehicleState, make_params
 
@@ -100,14 +100,13 @@ class Simulator:
         d, road = params.driver, params.road
         dt = params.sim.step_length
         layout = self.layout
-        slots = jnp.arange(self.num_slots, dtype=jnp.int32)
         v, x, lane = veh.v, veh.x, veh.lane
         v0 = idm.desired_speed(d, road.speed_limit)
 
-        lead, foll = own_lane_neighbours(layout, sorted_keys)
+        lead, foll, l_lead, l_foll = lane_neighbours(layout, sorted_keys, (1,))
         free = idm.free_term(d, v, v0)
         left_ok = veh.active & lanes_adjacent(road, lane, lane + 1, x, self.num_lanes)
-        l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, lane + 1, left_ok)
+        l_lead, l_foll = restrict(l_lead, left_ok), restrict(l_foll, left_ok)
 
         def gap_to(nb):
             return take(veh.x, jnp.maximum(nb.slot, 0)) - d.length - x

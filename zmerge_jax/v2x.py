@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from zmerge_jax.dynamics.gather import take
-from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours, own_lane_neighbours
+from zmerge_jax.dynamics.neighbours import KeyLayout, lane_neighbours, restrict
 from zmerge_jax.metrics import queue_lengths
 from zmerge_jax.types import SimParams, VehicleState
 
@@ -74,23 +74,21 @@ def _time_to_merge_point(params: SimParams, x, v):
 
 
 def _vehicle_features(params: SimParams, veh: VehicleState, num_lanes: int):
-    """(N, 4): speed, acceleration, lane, time to the MP of every slot, normalised."""
+    """(4, N): speed, acceleration, lane, time to the MP of every slot, normalised."""
     d = params.driver
     return jnp.stack([veh.v / params.road.speed_limit,
                       jnp.clip(veh.accel / d.emergency_decel, -1.0, 1.0),
                       veh.lane / max(num_lanes - 1, 1),
-                      _time_to_merge_point(params, veh.x, veh.v)], axis=-1)
+                      _time_to_merge_point(params, veh.x, veh.v)])
 
 
 def neighbour_slots(layout: KeyLayout, veh: VehicleState, sorted_keys):
     """The six V2V neighbours of every slot, in ``NEIGHBOUR_ORDER`` (before the range check)."""
-    slots = jnp.arange(veh.x.shape[-1], dtype=jnp.int32)
-    lead, foll = own_lane_neighbours(layout, sorted_keys)
+    lead, foll, l_lead, l_foll, r_lead, r_foll = lane_neighbours(layout, sorted_keys, (1, -1))
     left = veh.active & (veh.lane + 1 < layout.num_lanes)
     right = veh.active & (veh.lane >= 1)
-    l_lead, l_foll = find_neighbours(layout, sorted_keys, veh.x, slots, veh.lane + 1, left)
-    r_lead, r_foll = find_neighbours(layout, sorted_keys, veh.x, slots, veh.lane - 1, right)
-    return (lead, foll, l_lead, l_foll, r_lead, r_foll)
+    return (lead, foll, restrict(l_lead, left), restrict(l_foll, left), restrict(r_lead, right),
+            restrict(r_foll, right))
 
 
 def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys, rsu, rsu_visible=True,
@@ -104,19 +102,19 @@ def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     num_lanes = layout.num_lanes
     if neighbours is None:
         neighbours = neighbour_slots(layout, veh, sorted_keys)
-    feats = _vehicle_features(params, veh, num_lanes)  # (N, 4)
+    feats = _vehicle_features(params, veh, num_lanes)  # (4, N)
     in_range = veh.active & (jnp.abs(veh.x - params.road.merge_start) <= params.v2x.v2x_range)
     rsu = jnp.where(in_range[:, None] & rsu_visible, rsu, 0.0)
-    # The six neighbours' rows of (features, x) in one gather: (N, 6, 5).
-    slots = jnp.stack([jnp.maximum(nb.slot, 0) for nb in neighbours], axis=-1)
-    rows = take(jnp.concatenate([feats, veh.x[:, None]], axis=-1), slots)
-    dx = rows[..., 4] - veh.x[:, None]
-    exists = jnp.stack([nb.exists for nb in neighbours], axis=-1)
-    present = exists & (jnp.abs(dx) <= params.v2x.v2v_range)
-    block = jnp.concatenate([rows[..., :4], (dx / params.v2x.v2v_range)[..., None]], axis=-1)
-    block = jnp.where(present[..., None], block, MISSING_NEIGHBOUR)
-    obs = jnp.concatenate([rsu, feats, block.reshape(block.shape[0], -1)], axis=-1)
-    return jnp.where(veh.active[:, None], obs, 0.0)
+    # Built column by column, (42, N), and transposed once: XLA writes each column as one vectorised
+    # pass instead of choosing a source per entry of an (N, 42) concatenation.
+    cols = list(rsu.T) + list(feats)
+    for k, nb in enumerate(neighbours):
+        j = jnp.maximum(nb.slot, 0)
+        dx = take(veh.x, j) - veh.x
+        present = nb.exists & (jnp.abs(dx) <= params.v2x.v2v_range)
+        values = [take(f, j) for f in feats] + [dx / params.v2x.v2v_range]
+        cols += [jnp.where(present, value, missing) for value, missing in zip(values, MISSING_NEIGHBOUR[k])]
+    return jnp.where(veh.active[None, :], jnp.stack(cols), 0.0).T
 
 
 @struct.dataclass

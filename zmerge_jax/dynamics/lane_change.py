@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.gather import scatter_max, take
-from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, find_neighbours, own_lane_neighbours
+from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, lane_neighbours, restrict
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
 
@@ -83,9 +83,9 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     left_adj = veh.active & lanes_adjacent(road, lane, left_lane, x, num_lanes)
     right_adj = veh.active & lanes_adjacent(road, lane, right_lane, x, num_lanes)
 
-    own_lead, _ = own_lane_neighbours(layout, sorted_keys)
-    l_lead, l_foll = find_neighbours(layout, sorted_keys, x, slots, left_lane, left_adj)
-    r_lead, r_foll = find_neighbours(layout, sorted_keys, x, slots, right_lane, right_adj)
+    own_lead, _, l_lead, l_foll, r_lead, r_foll = lane_neighbours(layout, sorted_keys, (1, -1))
+    l_lead, l_foll = restrict(l_lead, left_adj), restrict(l_foll, left_adj)
+    r_lead, r_foll = restrict(r_lead, right_adj), restrict(r_foll, right_adj)
 
     # --- desires -------------------------------------------------------------------------------
     on_accel_lane = veh.active & (lane == 0) & (x >= road.merge_start)

@@ -134,3 +134,40 @@ def own_lane_neighbours(layout: KeyLayout, sorted_keys):
     both = scatter_set(jnp.full((n, 2), -1, jnp.int32), target, jnp.stack([lead_sorted, foll_sorted], -1))
     leader, follower = both[:, 0], both[:, 1]
     return Neighbour(leader, leader >= 0), Neighbour(follower, follower >= 0)
+
+
+def restrict(nb: Neighbour, valid) -> Neighbour:
+    """``nb`` where ``valid``, no neighbour elsewhere."""
+    ok = nb.exists & valid
+    return Neighbour(jnp.where(ok, nb.slot, -1), ok)
+
+
+def lane_neighbours(layout: KeyLayout, sorted_keys, offsets=(1, -1)):
+    """Own-lane leader and follower of every slot, then leader and follower in lane + ``offset`` per offset.
+
+    Equal to ``own_lane_neighbours`` and to ``find_neighbours`` at the slot's own (lane, x) in lane + offset
+    (where that lane exists; masks like ``lanes_adjacent`` are the caller's, e.g. with ``restrict``). The
+    searches run in sorted order with queries made from the keys themselves, and one scatter puts every
+    column back in slot order, so the results come out of one kernel (which XLA does not recompute in
+    each consumer). Returns a tuple of ``Neighbour`` of shape (N,): leader, follower, then per offset.
+    """
+    n = sorted_keys.shape[-1]
+    slot = layout.slot(sorted_keys)
+    lane = layout.lane(sorted_keys)
+    valid = lane < layout.num_lanes
+    same_next = jnp.concatenate([lane[1:] == lane[:-1], jnp.zeros((1,), bool)]) & valid
+    same_prev = jnp.concatenate([jnp.zeros((1,), bool), lane[1:] == lane[:-1]]) & valid
+    cols = [jnp.where(same_next, jnp.roll(slot, -1), -1), jnp.where(same_prev, jnp.roll(slot, 1), -1)]
+    top = sorted_keys | (2 ** layout.slot_bits - 1)  # the largest key at this (lane, xq)
+    lane_unit = 1 << (layout.x_bits + layout.slot_bits)
+    for offset in offsets:
+        target = lane + offset
+        ok = valid & (target >= 0) & (target < layout.num_lanes)
+        pos = count_at_most(sorted_keys, top + offset * lane_unit)  # everything at or behind xq in the target lane
+        lead_key = take(sorted_keys, jnp.minimum(pos, n - 1))
+        foll_key = take(sorted_keys, jnp.maximum(pos - 1, 0))
+        lead_ok = ok & (pos < n) & (layout.lane(lead_key) == target)
+        foll_ok = ok & (pos >= 1) & (layout.lane(foll_key) == target)
+        cols += [jnp.where(lead_ok, layout.slot(lead_key), -1), jnp.where(foll_ok, layout.slot(foll_key), -1)]
+    table = scatter_set(jnp.full((n, len(cols)), -1, jnp.int32), jnp.where(valid, slot, n), jnp.stack(cols, -1))
+    return tuple(Neighbour(table[:, k], table[:, k] >= 0) for k in range(len(cols)))

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.actions import HybridAction
+from zmerge_jax.dynamics.gather import materialize
 from zmerge_jax.dynamics.lane_change import is_safe
 from zmerge_jax.env import EnvState, MergeEnv
 from zmerge_jax.methods import KEEP, LEFT
@@ -44,7 +45,7 @@ def random_policy(env: MergeEnv) -> Policy:
     def policy(key, obs, state, params):
         n = obs.shape[0]
         lim = env.limits
-        u_kind, u_acc, u_gap = jax.random.uniform(key, (3, n))
+        u_kind, u_acc, u_gap = materialize(jax.random.uniform(key, (3, n)))  # drawn once, read by many kernels
         pick = jnp.minimum((u_kind * len(allowed)).astype(jnp.int32), len(allowed) - 1)
         kind = jnp.full((n,), allowed[0], jnp.int32)
         for i, k in enumerate(allowed[1:], start=1):

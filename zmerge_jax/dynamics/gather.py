@@ -76,3 +76,12 @@ def _scatter(op: str):
 scatter_set = _scatter("set")
 scatter_min = _scatter("min")
 scatter_max = _scatter("max")
+
+
+def materialize(values):
+    """``values`` unchanged, computed once: an identity scatter, which XLA's CPU backend does not fuse.
+
+    XLA fuses cheap elementwise producers into every consumer and recomputes them there; a long cheap
+    chain (e.g. the Threefry hash behind random draws) read by many consumers is cheaper stored once.
+    """
+    return scatter_set(jnp.zeros_like(values), jnp.arange(values.shape[0], dtype=jnp.int32), values)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.gather import materialize, take
 from zmerge_jax.road import lane_start
 from zmerge_jax.types import SimParams, VehicleState
 
@@ -91,26 +92,38 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     front = lane_start(road, lanes) + d.length  # (L,) front bumper of an inserted vehicle
     in_lane = veh.active[None, :] & (veh.lane[None, :] == lanes[:, None])  # (L, N)
     back = jnp.where(in_lane, (veh.x - d.length)[None, :], jnp.inf)
-    tail = jnp.argmin(back, axis=1)
+    # The tail (argmin of the back): the lowest slot at the smallest back; two plain reductions.
+    slots = jnp.arange(n, dtype=jnp.int32)
+    tail_back = jnp.min(back, axis=1)
     has_tail = jnp.any(in_lane, axis=1)
-    gap = veh.x[tail] - d.length - front
+    tail = jnp.min(jnp.where(in_lane & (back == tail_back[:, None]), slots, n), axis=1)
+    tail = jnp.where(has_tail, tail, 0)
+    gap = take(veh.x, tail) - d.length - front
     v0 = idm.desired_speed(d, road.speed_limit)
-    speed = insertion_speed(params, gap, veh.v[tail], has_tail, v0)
+    # (L,) stored once: the unrolled iteration is a long chain that XLA would otherwise recompute per slot.
+    speed = materialize(insertion_speed(params, gap, take(veh.v, tail), has_tail, v0))
     fits = ~has_tail | (gap >= d.min_gap)
     want = (backlog > 0) & fits
 
-    # The k-th inserting lane takes the k-th free slot.
+    # The k-th inserting lane takes the k-th free slot (the lowest slot of that free rank).
     rank = jnp.cumsum(want) - 1
     free_rank = jnp.cumsum(free) - 1
     match = free[None, :] & (free_rank[None, :] == rank[:, None])  # (L, N)
-    ok = want & jnp.any(match, axis=1)
-    slot = jnp.where(ok, jnp.argmax(match, axis=1), n)  # n = dropped
+    first = jnp.min(jnp.where(match, slots, n), axis=1)
+    ok = want & (first < n)
+    slot = jnp.where(ok, first, n)  # n = dropped
 
     is_av = jax.random.bernoulli(key_type, traffic.penetration_rate, (num_lanes,))
     ids = next_id + jnp.cumsum(ok) - 1
 
+    # The lanes take distinct slots: each field is a per-slot select over the lanes, no scatter.
+    hits = [slots == slot[k] for k in range(num_lanes)]
+
     def put(field, value):
-        return field.at[slot].set(jnp.broadcast_to(value, (num_lanes,)).astype(field.dtype), mode="drop")
+        value = jnp.broadcast_to(value, (num_lanes,)).astype(field.dtype)
+        for k in range(num_lanes):
+            field = jnp.where(hits[k], value[k], field)
+        return field
 
     veh = veh.replace(
         active=put(veh.active, True), vehicle_id=put(veh.vehicle_id, ids), x=put(veh.x, front),
@@ -120,6 +133,6 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
         keep_right=put(veh.keep_right, 0.0), merge_blocked=put(veh.merge_blocked, False),
         stopped=put(veh.stopped, False), lane_changes=put(veh.lane_changes, 0), depart_step=put(veh.depart_step, step),
     )
-    inserted = jnp.zeros((n,), bool).at[slot].set(True, mode="drop")
+    inserted = put(jnp.zeros((n,), bool), True)
     backlog = backlog - ok.astype(jnp.int32)
     return veh, backlog, inserted, arrivals, next_id + jnp.sum(ok).astype(jnp.int32)

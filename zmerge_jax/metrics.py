@@ -27,53 +27,59 @@ import numpy as np
 from zmerge_jax.types import SimParams, SimState, StepEvents, VehicleState
 
 
+def zone_queues(veh: VehicleState, zones, queue_speed):
+    """Queue of each zone ``(lane, lo, hi)``: slow vehicles downstream of the zone's most downstream fast one.
+
+    The zones are stacked, so that all of them take one max- and one sum-reduction.
+    """
+    lane = jnp.stack([jnp.asarray(z[0], jnp.int32) for z in zones])[:, None]
+    lo = jnp.stack([jnp.asarray(z[1], jnp.float32) for z in zones])[:, None]
+    hi = jnp.stack([jnp.asarray(z[2], jnp.float32) for z in zones])[:, None]
+    in_zone = veh.active & (veh.lane == lane) & (veh.x >= lo) & (veh.x <= hi)  # (Z, N)
+    slow = veh.v < queue_speed
+    x_fast = jnp.max(jnp.where(in_zone & ~slow, veh.x, -jnp.inf), axis=-1, keepdims=True)
+    return jnp.sum(in_zone & slow & (veh.x > x_fast), axis=-1)
+
+
 def zone_queue(veh: VehicleState, lane, lo, hi, queue_speed):
     """Queue in ``lane`` over [lo, hi]: slow vehicles downstream of the most downstream fast one."""
-    in_zone = veh.active & (veh.lane == lane) & (veh.x >= lo) & (veh.x <= hi)
-    slow = veh.v < queue_speed
-    x_fast = jnp.max(jnp.where(in_zone & ~slow, veh.x, -jnp.inf))
-    return jnp.sum(in_zone & slow & (veh.x > x_fast))
+    return zone_queues(veh, [(lane, lo, hi)], queue_speed)[0]
 
 
 def queue_lengths(params: SimParams, veh: VehicleState, num_lanes: int):
     """(acceleration-lane queue, pre-merging-zone mainline queue, on-ramp queue), vehicles."""
     road, q = params.road, params.metrics.queue_speed
-    accel_q = zone_queue(veh, 0, road.merge_start, road.accel_lane_end, q)
-    pre_q = sum(zone_queue(veh, lane, road.warmup_end, road.merge_start, q) for lane in range(1, num_lanes))
-    ramp_q = zone_queue(veh, 0, road.ramp_start, road.merge_start, q)
-    return accel_q, pre_q, ramp_q
+    zones = ([(0, road.merge_start, road.accel_lane_end), (0, road.ramp_start, road.merge_start)]
+             + [(lane, road.warmup_end, road.merge_start) for lane in range(1, num_lanes)])
+    queues = zone_queues(veh, zones, q)
+    return queues[0], jnp.sum(queues[2:]), queues[1]
 
 
 def step_metrics(params: SimParams, prev: SimState, state: SimState, events: StepEvents, num_lanes: int) -> dict:
-    """Scalars of one step of one environment (sums and counts)."""
+    """Scalars of one step of one environment (sums and counts).
+
+    The per-slot terms are stacked into one integer and one float array, so that each kind takes one
+    reduction instead of one per metric.
+    """
     veh, m = state.vehicles, params.metrics
     act = veh.active
-    n_act = jnp.sum(act)
     abs_a = jnp.abs(veh.accel)
     both = act & prev.vehicles.active & ~events.inserted
     jerk = jnp.abs(veh.accel - prev.vehicles.accel) / params.sim.step_length
     accel_q, pre_q, ramp_q = queue_lengths(params, veh, num_lanes)
     av = act & veh.is_av
-    return dict(
-        active=n_act,
-        speed_sum=jnp.sum(jnp.where(act, veh.v, 0.0)),
-        av_active=jnp.sum(av),
-        av_speed_sum=jnp.sum(jnp.where(av, veh.v, 0.0)),
-        abs_accel_sum=jnp.sum(jnp.where(act, abs_a, 0.0)),
-        above_comfort=jnp.sum(act & (abs_a > m.comfort_accel)),
-        above_acceptable=jnp.sum(act & (abs_a > m.acceptable_accel)),
-        jerk_sum=jnp.sum(jnp.where(both, jerk, 0.0)),
-        jerk_count=jnp.sum(both),
-        queue_accel=accel_q,
-        queue_premerge=pre_q,
-        queue_ramp=ramp_q,
-        backlog=jnp.sum(state.backlog),
-        exits=jnp.sum(events.exited),
-        collisions=jnp.sum(events.collided),
-        inserted=jnp.sum(events.inserted),
-        merges=jnp.sum(events.merged),
-        lane_changes=jnp.sum(events.lane_change != 0),
-    )
+    counts = dict(active=act, av_active=av, above_comfort=act & (abs_a > m.comfort_accel),
+                  above_acceptable=act & (abs_a > m.acceptable_accel), jerk_count=both, exits=events.exited,
+                  collisions=events.collided, inserted=events.inserted, merges=events.merged,
+                  lane_changes=events.lane_change != 0)
+    sums = dict(speed_sum=jnp.where(act, veh.v, 0.0), av_speed_sum=jnp.where(av, veh.v, 0.0),
+                abs_accel_sum=jnp.where(act, abs_a, 0.0), jerk_sum=jnp.where(both, jerk, 0.0))
+    count_totals = jnp.sum(jnp.stack([v.astype(jnp.int32) for v in counts.values()]), axis=-1)
+    sum_totals = jnp.sum(jnp.stack(list(sums.values())), axis=-1)
+    out = {k: count_totals[i] for i, k in enumerate(counts)}
+    out.update({k: sum_totals[i] for i, k in enumerate(sums)})
+    out.update(queue_accel=accel_q, queue_premerge=pre_q, queue_ramp=ramp_q, backlog=jnp.sum(state.backlog))
+    return out
 
 
 def summarize(series: dict, final_counters: dict, num_envs: int, num_steps: int, step_length: float) -> dict:

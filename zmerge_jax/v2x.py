@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from zmerge_jax.dynamics.gather import take
+from zmerge_jax.dynamics.gather import materialize, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, lane_neighbours, restrict
 from zmerge_jax.metrics import queue_lengths
 from zmerge_jax.types import SimParams, VehicleState
@@ -102,7 +102,8 @@ def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     num_lanes = layout.num_lanes
     if neighbours is None:
         neighbours = neighbour_slots(layout, veh, sorted_keys)
-    feats = _vehicle_features(params, veh, num_lanes)  # (4, N)
+    # (4, N) stored once: every neighbour column gathers from it (XLA would recompute it in each).
+    feats = materialize(_vehicle_features(params, veh, num_lanes))
     in_range = veh.active & (jnp.abs(veh.x - params.road.merge_start) <= params.v2x.v2x_range)
     rsu = jnp.where(in_range[:, None] & rsu_visible, rsu, 0.0)
     # Built column by column, (42, N), and transposed once: XLA writes each column as one vectorised

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.dynamics import idm  # noqa: E402
-from zmerge_jax.dynamics.neighbours import find_neighbours, sort_keys  # noqa: E402
+from zmerge_jax.dynamics.neighbours import sort_keys  # noqa: E402
 from zmerge_jax.rollout import ChunkedRollout  # noqa: E402
 from zmerge_jax.simulator import Simulator  # noqa: E402
 
@@ -46,10 +46,14 @@ def reference_kernel(sim: Simulator, params, num_steps: int):
     def one(veh):
         def body(veh, _):
             keys = sort_keys(layout, veh.active, veh.lane, veh.x)
-            slots = jnp.arange(sim.num_slots)
-            lead, _ = find_neighbours(layout, keys, veh.x, slots, veh.lane, veh.active)
-            li = jnp.maximum(lead.slot, 0)
-            v_safe = idm.follow_speed(d, veh.v, veh.x[li] - d.length - veh.x, veh.v[li], lead.exists, v0,
+            # The leader by jnp.searchsorted and plain indexing, as in every earlier release of this
+            # benchmark (the simulator's own search has changed since; the reference must not).
+            query = layout.pack(veh.lane, veh.x, jnp.full((sim.num_slots,), 2 ** layout.slot_bits - 1))
+            pos = jnp.searchsorted(keys, query, side="right", method="scan_unrolled")
+            lead_key = keys[jnp.clip(pos, 0, sim.num_slots - 1)]
+            has_lead = veh.active & (pos < sim.num_slots) & (layout.lane(lead_key) == veh.lane)
+            li = layout.slot(lead_key)
+            v_safe = idm.follow_speed(d, veh.v, veh.x[li] - d.length - veh.x, veh.v[li], has_lead, v0,
                                       veh.min_gap, dt)
             v_next = idm.finalize_speed(d, veh.v, v_safe, v0, dt)
             # keep the road filled: wrap positions so the active count stays that of the input states

@@ -122,18 +122,7 @@ def own_lane_neighbours(layout: KeyLayout, sorted_keys):
 
     Returns two ``Neighbour`` of shape (N,); empty slots have none.
     """
-    n = sorted_keys.shape[-1]
-    slot = layout.slot(sorted_keys)
-    lane = layout.lane(sorted_keys)
-    valid = lane < layout.num_lanes
-    same_next = jnp.concatenate([lane[1:] == lane[:-1], jnp.zeros((1,), bool)]) & valid
-    same_prev = jnp.concatenate([jnp.zeros((1,), bool), lane[1:] == lane[:-1]]) & valid
-    lead_sorted = jnp.where(same_next, jnp.roll(slot, -1), -1)
-    foll_sorted = jnp.where(same_prev, jnp.roll(slot, 1), -1)
-    target = jnp.where(valid, slot, n)
-    both = scatter_set(jnp.full((n, 2), -1, jnp.int32), target, jnp.stack([lead_sorted, foll_sorted], -1))
-    leader, follower = both[:, 0], both[:, 1]
-    return Neighbour(leader, leader >= 0), Neighbour(follower, follower >= 0)
+    return lane_neighbours(layout, sorted_keys, ())
 
 
 def restrict(nb: Neighbour, valid) -> Neighbour:

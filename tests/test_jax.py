@@ -72,3 +72,46 @@ def test_neighbours_match_brute_force():
                 assert int(lead.slot[i]) == exp_lead
                 if target_offset != 0:
                     assert int(foll.slot[i]) == exp_foll
+
+
+def test_unrolled_threefry_gives_the_same_bits():
+    """zmerge_jax._cpu_rng swaps the CPU lowering of Threefry for the fused one: the bits must not change."""
+    from zmerge_jax import _cpu_rng
+    from jax._src.random import threefry2x32 as tf
+    assert _cpu_rng.UNROLLED_THREEFRY
+    k1, k2 = np.uint32(0x12345678), np.uint32(0x9ABCDEF0)
+    x1 = jnp.arange(257, dtype=jnp.uint32)
+    x2 = x1 * np.uint32(2654435761)
+    rolled = jax.jit(lambda a, b: tf._threefry2x32_lowering(k1, k2, a, b, use_rolled_loops=True))(x1, x2)
+    registered = jax.jit(lambda a, b: tf.threefry2x32_p.bind(jnp.broadcast_to(k1, a.shape), jnp.broadcast_to(k2, a.shape),
+                                                             a, b))(x1, x2)
+    np.testing.assert_array_equal(np.asarray(rolled[0]), np.asarray(registered[0]))
+    np.testing.assert_array_equal(np.asarray(rolled[1]), np.asarray(registered[1]))
+
+
+def test_flat_gathers_and_scatters_equal_plain_indexing_under_vmap():
+    """dynamics.gather: the flattened batching rules give what plain indexing gives, batched or not, nested."""
+    from zmerge_jax.dynamics.gather import scatter_max, scatter_min, scatter_set, take
+    rng = np.random.default_rng(1)
+    b1, b2, n = 3, 4, 16
+    vals = jnp.asarray(rng.normal(size=(b1, b2, n)), jnp.float32)
+    rows = jnp.asarray(rng.normal(size=(b1, b2, n, 2)), jnp.float32)
+    idx = jnp.asarray(rng.integers(0, n, (b1, b2, n)), jnp.int32)
+    # A permutation with some entries >= n (dropped): no two updates of one target, so "set" is deterministic.
+    perm = np.argsort(rng.random((b1, b2, n)), axis=-1)
+    drop_idx = jnp.asarray(np.where(rng.random((b1, b2, n)) < 0.3, n + 2, perm), jnp.int32)
+    upd = jnp.asarray(rng.normal(size=(b1, b2, n)), jnp.float32)
+
+    def twice(f, axes):
+        return jax.jit(jax.vmap(jax.vmap(f, in_axes=axes), in_axes=axes))
+
+    np.testing.assert_array_equal(twice(take, (0, 0))(vals, idx), jax.vmap(jax.vmap(lambda v, i: v[i]))(vals, idx))
+    np.testing.assert_array_equal(twice(take, (0, 0))(rows, idx), jax.vmap(jax.vmap(lambda v, i: v[i]))(rows, idx))
+    np.testing.assert_array_equal(twice(take, (None, 0))(vals[0, 0], idx), vals[0, 0][idx])
+    np.testing.assert_array_equal(twice(take, (0, None))(vals, idx[0, 0]), vals[:, :, idx[0, 0]])
+    for ours, op in ((scatter_set, "set"), (scatter_min, "min"), (scatter_max, "max")):
+        plain = jax.vmap(jax.vmap(lambda v, i, u: getattr(v.at[i], op)(u, mode="drop")))
+        np.testing.assert_array_equal(twice(ours, (0, 0, 0))(vals, drop_idx, upd), plain(vals, drop_idx, upd))
+        np.testing.assert_array_equal(twice(ours, (None, 0, None))(vals[0, 0], drop_idx, upd[0, 0]),
+                                      plain(jnp.broadcast_to(vals[0, 0], vals.shape), drop_idx,
+                                            jnp.broadcast_to(upd[0, 0], upd.shape)))

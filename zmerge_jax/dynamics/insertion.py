@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.gather import materialize, take
 from zmerge_jax.road import lane_start
 from zmerge_jax.types import SimParams, VehicleState
 
@@ -45,8 +46,37 @@ def insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):
         v_new = jnp.where(done | secure, v, v2)
         return v_new, done | secure | settled
 
-    v, _ = jax.lax.fori_loop(0, INSERTION_ITERATIONS, body, (jnp.broadcast_to(v0, gap.shape), ~has_tail))
+    # Unrolled: the iterations fuse into a few kernels instead of a loop of small ones (same arithmetic).
+    v, _ = jax.lax.fori_loop(0, INSERTION_ITERATIONS, body, (jnp.broadcast_to(v0, gap.shape), ~has_tail), unroll=True)
     return jnp.where(has_tail, v, v0)
+
+
+POISSON_KNUTH_MAX_RATE = 10.0  # jax.random.poisson draws by Knuth's method below this rate, by rejection above
+
+
+def _poisson_knuth(key, lam):
+    """Knuth's Poisson sampler exactly as ``jax.random.poisson`` runs it for rates below 10 (same bits)."""
+    def body(carry):
+        i, k, rng, log_prod = carry
+        rng, sub = jax.random.split(rng)
+        k = jnp.where(log_prod > -lam, k + 1, k)
+        return i + 1, k, rng, log_prod + jnp.log(jax.random.uniform(sub, lam.shape, jnp.float32))
+
+    def cond(carry):
+        return jnp.any(carry[3] > -lam)
+
+    init = (0, jnp.zeros(lam.shape, jnp.int32), key, jnp.zeros(lam.shape, jnp.float32))
+    return jnp.where(lam == 0, 0, jax.lax.while_loop(cond, body, init)[1] - 1)
+
+
+def poisson(key, lam):
+    """(L,) int32 Poisson(lam) draws, the same values as ``jax.random.poisson(key, lam)``.
+
+    ``jax.random.poisson`` runs its rejection sampler beside Knuth's and selects; arrival rates per step
+    are far below 10, so this runs Knuth's alone and falls back to JAX's sampler only when a rate is not.
+    """
+    return jax.lax.cond(jnp.all(lam < POISSON_KNUTH_MAX_RATE), _poisson_knuth,
+                        lambda k, r: jax.random.poisson(k, r, r.shape).astype(jnp.int32), key, lam)
 
 
 def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, backlog, next_id, step,
@@ -56,33 +86,44 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     n = veh.x.shape[-1]
     lanes = jnp.arange(num_lanes, dtype=jnp.int32)
     flow = jnp.where(lanes == 0, traffic.ramp_flow, traffic.mainline_flow)
-    arrivals = jax.random.poisson(key_arrive, flow / SECONDS_PER_HOUR * params.sim.step_length, (num_lanes,))
-    arrivals = arrivals.astype(jnp.int32)
+    arrivals = poisson(key_arrive, flow / SECONDS_PER_HOUR * params.sim.step_length)
     backlog = backlog + arrivals
 
     front = lane_start(road, lanes) + d.length  # (L,) front bumper of an inserted vehicle
     in_lane = veh.active[None, :] & (veh.lane[None, :] == lanes[:, None])  # (L, N)
     back = jnp.where(in_lane, (veh.x - d.length)[None, :], jnp.inf)
-    tail = jnp.argmin(back, axis=1)
+    # The tail (argmin of the back): the lowest slot at the smallest back; two plain reductions.
+    slots = jnp.arange(n, dtype=jnp.int32)
+    tail_back = jnp.min(back, axis=1)
     has_tail = jnp.any(in_lane, axis=1)
-    gap = veh.x[tail] - d.length - front
+    tail = jnp.min(jnp.where(in_lane & (back == tail_back[:, None]), slots, n), axis=1)
+    tail = jnp.where(has_tail, tail, 0)
+    gap = take(veh.x, tail) - d.length - front
     v0 = idm.desired_speed(d, road.speed_limit)
-    speed = insertion_speed(params, gap, veh.v[tail], has_tail, v0)
+    # (L,) stored once: the unrolled iteration is a long chain that XLA would otherwise recompute per slot.
+    speed = materialize(insertion_speed(params, gap, take(veh.v, tail), has_tail, v0))
     fits = ~has_tail | (gap >= d.min_gap)
     want = (backlog > 0) & fits
 
-    # The k-th inserting lane takes the k-th free slot.
+    # The k-th inserting lane takes the k-th free slot (the lowest slot of that free rank).
     rank = jnp.cumsum(want) - 1
     free_rank = jnp.cumsum(free) - 1
     match = free[None, :] & (free_rank[None, :] == rank[:, None])  # (L, N)
-    ok = want & jnp.any(match, axis=1)
-    slot = jnp.where(ok, jnp.argmax(match, axis=1), n)  # n = dropped
+    first = jnp.min(jnp.where(match, slots, n), axis=1)
+    ok = want & (first < n)
+    slot = jnp.where(ok, first, n)  # n = dropped
 
     is_av = jax.random.bernoulli(key_type, traffic.penetration_rate, (num_lanes,))
     ids = next_id + jnp.cumsum(ok) - 1
 
+    # The lanes take distinct slots: each field is a per-slot select over the lanes, no scatter.
+    hits = [slots == slot[k] for k in range(num_lanes)]
+
     def put(field, value):
-        return field.at[slot].set(jnp.broadcast_to(value, (num_lanes,)).astype(field.dtype), mode="drop")
+        value = jnp.broadcast_to(value, (num_lanes,)).astype(field.dtype)
+        for k in range(num_lanes):
+            field = jnp.where(hits[k], value[k], field)
+        return field
 
     veh = veh.replace(
         active=put(veh.active, True), vehicle_id=put(veh.vehicle_id, ids), x=put(veh.x, front),
@@ -92,6 +133,6 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
         keep_right=put(veh.keep_right, 0.0), merge_blocked=put(veh.merge_blocked, False),
         stopped=put(veh.stopped, False), lane_changes=put(veh.lane_changes, 0), depart_step=put(veh.depart_step, step),
     )
-    inserted = jnp.zeros((n,), bool).at[slot].set(True, mode="drop")
+    inserted = put(jnp.zeros((n,), bool), True)
     backlog = backlog - ok.astype(jnp.int32)
     return veh, backlog, inserted, arrivals, next_id + jnp.sum(ok).astype(jnp.int32)

@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml | $(PY)
 install: $(STAMP)
 
 test: install
-	$(PY) -m pytest -q -n 2 tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup tests
 
 # The fast simulator on the paper's scenario, then zmerge trained for DEMO_MINUTES (configs/fast.yaml; an
 # interrupted demo resumes its run) and scored beside the keep and rule policies.

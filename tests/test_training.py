@@ -216,6 +216,9 @@ def test_jitted_train_step_and_update_trace_once(smoke_trainer):
 # --------------------------------------------------------------------------------------------------
 # Runs: smoke learning, resume, command line, checkpoints
 # --------------------------------------------------------------------------------------------------
+SMOKE_GROUP = pytest.mark.xdist_group("smoke_run")  # one worker runs (and compiles) the smoke run once
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     from zmerge_jax.training.loop import run_training
@@ -225,36 +228,41 @@ def smoke_run(tmp_path_factory):
     return cfg, out, summary
 
 
+@SMOKE_GROUP
 def test_smoke_run_learns_beyond_the_random_policy(smoke_run):
-    from zmerge_jax.agents.reference import random_policy
-    from zmerge_jax.rollout import policy_rollout
-    from zmerge_jax.training.loop import flat_summary
     from zmerge_jax.training.train import Trainer
+    from zmerge_jax.training.loop import flat_summary
 
     cfg, out, summary = smoke_run
-    tr = Trainer(cfg)
+    tr = Trainer.for_config(cfg)
     t = cfg.train
-    series = jax.jit(lambda k: policy_rollout(tr.env, random_policy(tr.env), tr.eval_params, t.eval_envs, t.eval_steps, k))(
-        jax.random.PRNGKey(t.eval_seed))
-    rand = flat_summary(jax.device_get(series), t.eval_envs, t.eval_steps, cfg.sim.step_length)
+    key = jax.random.PRNGKey(t.eval_seed)
+
+    def score(series):
+        return flat_summary(jax.device_get(series), t.eval_envs, t.eval_steps, cfg.sim.step_length)["reward_per_agent_step"]
+
     learned = summary["final_eval"]
+    untrained = score(tr.evaluate(tr.init(jax.random.PRNGKey(cfg.seed)).learner, key))  # the same nets at step 0
+    rand, keep = score(tr.evaluate_reference("random", key)), score(tr.evaluate_reference("keep", key))
     assert learned["agent_steps"] > 1000
-    assert learned["reward_per_agent_step"] > rand["reward_per_agent_step"] + 0.15, (learned, rand)
+    margin = 0.1
+    assert learned["reward_per_agent_step"] > max(rand, keep, untrained) + margin, (learned["reward_per_agent_step"],
+                                                                                   rand, keep, untrained)
     for name in ("train.csv", "eval.csv", "reference.json", "summary.json", "learning_curve.png",
                  "checkpoint.msgpack", "policy.msgpack", "config.yaml"):
         assert (out / name).is_file(), name
     assert any((out / "tb").iterdir())
 
 
+@SMOKE_GROUP
 def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_path):
     from zmerge_jax import config as config_mod
     from zmerge_jax.training import checkpoint
     from zmerge_jax.training.loop import run_training
     from zmerge_jax.training.train import Trainer
 
-    cfg, _, _ = smoke_run
-    cfg = config_mod.replace(cfg, train=dict(total_steps=400, chunk_steps=100, checkpoint_every=200, eval_every=1000,
-                                             learning_starts=100))
+    cfg, _, _ = smoke_run  # the smoke configuration: only total_steps differs, so the compiled code is shared
+    cfg = config_mod.replace(cfg, train=dict(total_steps=400))
     out = tmp_path / "r"
     run_training(config_mod.replace(cfg, train=dict(total_steps=200)), out, progress=False)
     with pytest.raises(checkpoint.CheckpointError, match="--resume"):
@@ -263,7 +271,7 @@ def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_pat
         run_training(config_mod.replace(cfg, train=dict(lr_q=0.5)), out, resume=True, progress=False)
     resumed = run_training(cfg, out, resume=True, progress=False)
     assert resumed["step"] == 400
-    tr = Trainer(cfg)
+    tr = Trainer.for_config(cfg)
     _, restored = checkpoint.restore(out, jax.eval_shape(tr._init, jax.random.PRNGKey(cfg.seed)))
     ts = tr.init(jax.random.PRNGKey(cfg.seed))
     for _ in range(4):
@@ -274,6 +282,7 @@ def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_pat
     assert len(rows) == 1 + 4  # header + one row per chunk, none repeated by the resume
 
 
+@SMOKE_GROUP
 def test_checkpoint_errors_are_clear(smoke_run, tmp_path):
     from zmerge_jax.training.checkpoint import CheckpointError, load_policy
     _, out, _ = smoke_run
@@ -289,10 +298,11 @@ def test_checkpoint_errors_are_clear(smoke_run, tmp_path):
         load_policy(bad)
 
 
+@SMOKE_GROUP
 def test_cli_eval_prints_learned_beside_keep_and_rule(smoke_run, capsys):
     from zmerge_jax.cli import main
     _, out, _ = smoke_run
-    assert main(["eval", "--checkpoint", str(out), "--episodes", "2", "--steps", "100", "--json"]) == 0
+    assert main(["eval", "--checkpoint", str(out), "--json"]) == 0  # the run's evaluation settings: compiled already
     res = json.loads(capsys.readouterr().out)
     assert set(res["results"]) == {"learned", "keep", "rule"} and res["penetration_rate"] == 0.6
     assert main(["eval", "--checkpoint", str(out / "nothing")]) == 2

@@ -116,7 +116,7 @@ def cmd_eval(args) -> int:
                       eval_seed=t.eval_seed if args.seed is None else args.seed,
                       eval_penetration_rate=t.eval_penetration_rate if args.pr is None else args.pr)
     cfg = config_mod.replace(cfg, train=train_over)
-    trainer = Trainer(cfg)
+    trainer = Trainer.for_config(cfg)
     key = jax.random.PRNGKey(cfg.train.eval_seed)
     series = jax.jit(lambda k: policy_rollout(trainer.env, policy, trainer.eval_params, cfg.train.eval_envs,
                                               cfg.train.eval_steps, k))(key)

@@ -108,15 +108,9 @@ def _config_differences(a: dict, b: dict, prefix="") -> list[str]:
 
 def evaluate_references(trainer: Trainer, key) -> dict:
     """The keep and rule policies on the evaluation roads (the same key as every evaluation)."""
-    from zmerge_jax.agents.reference import POLICIES
-    from zmerge_jax.rollout import policy_rollout
-
-    t, out = trainer.cfg.train, {}
-    for name in ("keep", "rule"):
-        series = jax.jit(lambda k, p=POLICIES[name](trainer.env): policy_rollout(
-            trainer.env, p, trainer.eval_params, t.eval_envs, t.eval_steps, k))(key)
-        out[name] = flat_summary(jax.device_get(series), t.eval_envs, t.eval_steps, trainer.cfg.sim.step_length)
-    return out
+    t = trainer.cfg.train
+    return {name: flat_summary(jax.device_get(trainer.evaluate_reference(name, key)), t.eval_envs, t.eval_steps,
+                               trainer.cfg.sim.step_length) for name in ("keep", "rule")}
 
 
 def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progress: bool = True,
@@ -128,7 +122,7 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = cfg.train
-    trainer = Trainer(cfg)
+    trainer = Trainer.for_config(cfg)  # (its cfg has another train.total_steps: use ``cfg`` here)
     key = jax.random.PRNGKey(cfg.seed)
     eval_key = jax.random.PRNGKey(t.eval_seed)
     train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")

@@ -17,6 +17,7 @@ the buffer are replicated.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -91,7 +92,16 @@ def act_packed(agent_fn, obs, agents, capacity: int, limits):
 
 
 class Trainer:
-    """Everything static about one training run; the methods are pure and jit-compiled once."""
+    """Everything static about one training run; the methods are pure and jit-compiled once.
+
+    ``Trainer.for_config(cfg)`` returns one shared instance per configuration up to ``train.total_steps``
+    (which no compiled function depends on), so a resumed or extended run reuses the compiled code.
+    """
+
+    @classmethod
+    def for_config(cls, cfg: Config) -> "Trainer":
+        from zmerge_jax.config import replace
+        return _cached_trainer(replace(cfg, train=dict(total_steps=1)))
 
     def __init__(self, cfg: Config):
         self.cfg = cfg
@@ -105,6 +115,7 @@ class Trainer:
         self.init = jax.jit(self._init)
         self.run_chunk = jax.jit(self._run_chunk)  # no donation: Ctrl-C can still save the last state
         self.evaluate = jax.jit(self._evaluate)
+        self._reference_fns = {}
 
     # ----------------------------------------------------------------------------------------------
     def _shard(self, tree):
@@ -207,11 +218,25 @@ class Trainer:
         every agent (no packing limit: an evaluation never falls back to keep)."""
         return greedy_policy(self.agent, learner.actor, learner.q, self.env.limits, self.num_slots)
 
+    def evaluate_reference(self, name: str, key):
+        """Per-step metrics of the reference policy ``name`` (``agents.reference.POLICIES``) on the evaluation roads."""
+        if name not in self._reference_fns:
+            from zmerge_jax.agents.reference import POLICIES
+            t, policy = self.cfg.train, POLICIES[name](self.env)
+            self._reference_fns[name] = jax.jit(
+                lambda k: policy_rollout(self.env, policy, self.eval_params, t.eval_envs, t.eval_steps, k))
+        return self._reference_fns[name](key)
+
     def _evaluate(self, learner: Learner, key):
         """The greedy policy on ``eval_envs`` fresh roads at the evaluation penetration rate for ``eval_steps``
         steps: per-step metrics (T,) summed over the environments (``rollout.policy_rollout``)."""
         t = self.cfg.train
         return policy_rollout(self.env, self.policy(learner), self.eval_params, t.eval_envs, t.eval_steps, key)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_trainer(cfg: Config) -> Trainer:
+    return Trainer(cfg)
 
 
 def greedy_policy(agent: PDQN, actor, q, limits, capacity: int):

@@ -270,12 +270,10 @@ class SumoMergeEnv:
         arrivals = self._count_per_lane(ts.simulation.getLoadedIDList())
         self._backlog = self._count_per_lane(ts.simulation.getPendingVehicles())
 
-        is_av = a["is_av"]
-        for name, count in dict(inserted=inserted, exited=exited, collided=collided, av_inserted=inserted & is_av,
-                                av_collided=collided & is_av, ramp_inserted=inserted & a["from_ramp"],
-                                ramp_merged=merged, ramp_success=merge_success, ramp_failed=ramp_failed,
-                                lane_changes=lane_change != 0).items():
-            c[name] += int(np.sum(count))
+        counters = Counters(**c).add(inserted=inserted, exited=exited, collided=collided, is_av=a["is_av"],
+                                     from_ramp=a["from_ramp"], merged=merged, merge_success=merge_success,
+                                     ramp_failed=ramp_failed, lane_change=lane_change)
+        self._counters = {name: int(getattr(counters, name)) for name in COUNTER_NAMES}
         self._step += 1
         return StepEvents(exited=exited, collided=collided, merged=merged, merge_success=merge_success,
                           lane_change=lane_change, inserted=inserted, arrivals=arrivals)

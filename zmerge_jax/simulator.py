@@ -212,19 +212,9 @@ class Simulator:
         # had not stopped before or in its merge step; each ramp vehicle is counted once, success or failure.
         ramp_pending = veh.from_ramp & ((veh.lane == 0) | merged)
         ramp_failed = newly_stopped | (collided & ramp_pending & ~veh.stopped)
-        c = state.counters
-        counters = Counters(
-            inserted=c.inserted + jnp.sum(inserted),
-            exited=c.exited + jnp.sum(exited),
-            collided=c.collided + jnp.sum(collided),
-            av_inserted=c.av_inserted + jnp.sum(inserted & veh.is_av),
-            av_collided=c.av_collided + jnp.sum(collided & veh.is_av),
-            ramp_inserted=c.ramp_inserted + jnp.sum(inserted & veh.from_ramp),
-            ramp_merged=c.ramp_merged + jnp.sum(merged),
-            ramp_success=c.ramp_success + jnp.sum(merge_success),
-            ramp_failed=c.ramp_failed + jnp.sum(ramp_failed),
-            lane_changes=c.lane_changes + jnp.sum(lc.direction != 0),
-        )
+        counters = state.counters.add(inserted=inserted, exited=exited, collided=collided, is_av=veh.is_av,
+                                      from_ramp=veh.from_ramp, merged=merged, merge_success=merge_success,
+                                      ramp_failed=ramp_failed, lane_change=lc.direction)
         events = StepEvents(exited=exited, collided=collided, merged=merged, merge_success=merge_success,
                             lane_change=lc.direction, inserted=inserted, arrivals=arrivals)
         new_state = SimState(vehicles=veh, sorted_keys=keys, backlog=backlog, step=state.step + 1,

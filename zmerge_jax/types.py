@@ -177,6 +177,22 @@ class Counters:
     ramp_failed: jax.Array     # ramp vehicles that stopped on the acceleration lane, or collided before/in their merge
     lane_changes: jax.Array
 
+    def add(self, *, inserted, exited, collided, is_av, from_ramp, merged, merge_success, ramp_failed, lane_change):
+        """The counters after one step, from its per-slot event masks (JAX or NumPy arrays of (N,); ``lane_change``
+        is the -1/0/+1 direction). One definition for the fast simulator and the SUMO twin."""
+        return Counters(
+            inserted=self.inserted + inserted.sum(),
+            exited=self.exited + exited.sum(),
+            collided=self.collided + collided.sum(),
+            av_inserted=self.av_inserted + (inserted & is_av).sum(),
+            av_collided=self.av_collided + (collided & is_av).sum(),
+            ramp_inserted=self.ramp_inserted + (inserted & from_ramp).sum(),
+            ramp_merged=self.ramp_merged + merged.sum(),
+            ramp_success=self.ramp_success + merge_success.sum(),
+            ramp_failed=self.ramp_failed + ramp_failed.sum(),
+            lane_changes=self.lane_changes + (lane_change != 0).sum(),
+        )
+
 
 @struct.dataclass
 class SimState:

@@ -125,7 +125,6 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
     trainer = Trainer.for_config(cfg)  # (its cfg has another train.total_steps: use ``cfg`` here)
     key = jax.random.PRNGKey(cfg.seed)
     eval_key = jax.random.PRNGKey(t.eval_seed)
-    train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")
 
     if resume:
         template = jax.eval_shape(trainer._init, key)
@@ -137,16 +136,17 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         if diff:
             raise CheckpointError(f"{out} was trained with another configuration: " + "; ".join(diff[:5]))
         ts = jax.device_put(ts)
-        train_log.truncate(int(ts.step))
-        eval_log.truncate(int(ts.step))
         log(f"resumed {out} at step {int(ts.step)}")
     else:
         if (out / checkpoint.CHECKPOINT_FILE).exists():
             raise CheckpointError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
         for p in (out / "train.csv", out / "eval.csv"):
             p.unlink(missing_ok=True)
-        train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")
         ts = trainer.init(key)
+    train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")
+    if resume:  # rows written after the checkpoint are dropped
+        train_log.truncate(int(ts.step))
+        eval_log.truncate(int(ts.step))
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
     ref_path = out / "reference.json"

@@ -105,3 +105,25 @@ randomize:
   driver_params: [accel, decel, tau, min_gap, lc_assertive, speed_factor]   # driver.* parameters to randomise
   driver_spread: 0.1   # relative half-width of the driver draws
   demand_spread: 0.0   # relative half-width of the mainline and ramp flow draws
+surrogate:                  # the fast simulator's corrections to driver.* (SUMO always takes driver.*)
+  params: []                # driver.* parameters the fast simulator scales (empty: none)
+  scales: []                # one factor > 0 per entry of params
+calibrate:                  # zmerge calibrate: fit surrogate to SUMO (docs/sim2sim.md)
+  params: [lc_assertive, lc_cooperative, lc_cooperative_margin, lc_speed_gain, lc_keep_right]
+  scale_min: 0.1            # smallest scale searched
+  scale_max: 10.0           # largest scale searched
+  fit_demands: [0.3, 1.0]   # demand factors (x traffic flows) used for fitting
+  validate_demands: [0.5, 1.25]   # demand factors only used to check the fit
+  fit_seeds: [1, 2, 3, 4, 5]    # SUMO seeds used for fitting
+  validate_seeds: [11, 12, 13, 14, 15]     # SUMO seeds only used to check the fit
+  penetration_rate: 0.0     # AV share of the calibration traffic (AVs drive as HVs)
+  duration: 300.0           # simulated seconds per run, from an empty road
+  envs: 24                  # fast-simulator roads per demand level and candidate
+  population: 32            # candidates per search round
+  elites: 6                 # best candidates kept per round
+  iterations: 5             # search rounds
+  init_spread: 0.5          # std of the first round's log-scales
+  metrics: [average_speed_mps, outflow_veh_per_h, queue_accel_lane_mean, queue_premerge_mean, queue_ramp_mean,
+            ramp_success_rate_pct, merge_x_mean_m, lane_changes_per_veh]
+  tolerances: [0.5, 150.0, 0.5, 0.5, 0.5, 10.0, 5.0, 0.05]   # a gap of this size costs 1
+  seed: 0                   # PRNG seed of the search and of the fast simulator's roads

@@ -129,3 +129,57 @@ def main(args) -> int:
         print(format_table(results))
         print(f"results: {args.out / 'results.json'}")
     return 1 if results["failed"] else 0
+
+
+def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``calibrate`` (``sumo_validate.sim2sim.calibrate``) to ``zmerge``'s subcommands."""
+    from sumo_validate import sim2sim
+
+    p = subparsers.add_parser("calibrate", help="fit the fast simulator's lane-change model to SUMO",
+                              description=sim2sim.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=DEFAULT_CONFIG, help="YAML config (its calibrate section; default: %(default)s)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. calibrate.iterations=2 (repeatable)")
+    p.add_argument("--out", type=Path, default=Path("results/calibration"), help="output directory (default: %(default)s)")
+    p.add_argument("--write-config", type=Path, default=None, metavar="PATH",
+                   help="also write the calibrated config there (e.g. configs/calibrated.yaml)")
+    p.add_argument("--workers", type=_positive(int, "--workers"), default=None,
+                   help="parallel SUMO processes (default: CPU cores)")
+    p.add_argument("--cache-dir", default=None, help="where built SUMO scenarios are kept")
+    p.add_argument("--json", action="store_true", help="print the report's check section as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=calibrate_main)
+    return p
+
+
+def calibrate_main(args) -> int:
+    from zmerge_jax.config import ConfigError
+
+    from sumo_validate import sim2sim
+    from sumo_validate.evaluate import EvalError
+    from sumo_validate.network import NetworkError
+    from sumo_validate.settings import SettingsError, SumoNotAvailable, SumoSettings, import_sumo
+
+    try:
+        import_sumo()
+        settings = SumoSettings(cache_dir=args.cache_dir) if args.cache_dir else SumoSettings()
+        report = sim2sim.calibrate(args.config, tuple(args.overrides), args.out, args.workers or os.cpu_count() or 1,
+                                   args.write_config, settings, show_progress=not (args.no_progress or args.json))
+    except (ConfigError, EvalError, NetworkError, SettingsError, SumoNotAvailable) as err:
+        print(f"zmerge calibrate: {err}", file=sys.stderr)
+        return 2
+    check = report["check"]
+    if args.json:
+        print(json.dumps(dict(search=report["search"], losses=check["losses"], mean_abs_gap=check["mean_abs_gap"]),
+                         indent=2, default=float))
+        return 0
+    s = report["search"]
+    print("fitted surrogate scales: " + ", ".join(f"{p} x{v:.3g}" for p, v in zip(s["params"], s["best_scales"])))
+    print(f"fit loss {s['best_loss']:.3f} (uncalibrated {s['identity_loss']:.3f}) on SUMO seeds "
+          f"{report['calibrate']['fit_seeds']} at demands {report['calibrate']['fit_demands']}")
+    for split, by_variant in check["losses"].items():
+        print(f"check loss, {split}, SUMO seeds {check['seeds']}: before {by_variant['before']:.3f}, "
+              f"after {by_variant['after']:.3f}")
+    print((args.out / "gaps.md").read_text())
+    print(f"report: {args.out / 'calibration.json'}; config: {args.write_config or args.out / 'calibrated.yaml'}")
+    return 0

@@ -17,6 +17,7 @@ process dies is reported with its error; the others go on.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -52,6 +53,7 @@ class EvalSpec:
     checkpoint: str | None = None       # a trainer's run directory or checkpoint file
     duration: float = 300.0             # s per seed
     settings: SumoSettings = field(default_factory=SumoSettings)
+    trace: bool = False                 # also where ramp vehicles merge, and the vehicles' trajectories (sim2sim)
 
 
 def load_checkpoint_policy(path: str, capacity: int | None = None):
@@ -109,7 +111,9 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
     """
     import jax
 
+    from zmerge_jax.calibration import merge_stats, traffic_summary
     from zmerge_jax.metrics import summarize
+    from zmerge_jax.rollout import Trajectory
     from sumo_validate.env import SumoMergeEnv
 
     cfg, policy = resolve(spec)
@@ -119,7 +123,8 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
         params = twin.params
         obs, state = twin.reset(seed)
         key = jax.random.PRNGKey(seed)
-        rows, decision_s, step_s = [], [], []
+        rows, decision_s, step_s, merges, traj = [], [], [], [], []
+        merge_fn = jax.jit(merge_stats)
         for t in range(twin.num_steps):
             key, key_policy, key_step = jax.random.split(key, 3)
             t0 = time.perf_counter()
@@ -131,6 +136,10 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
                        **{f"reward_{k}": v.sum() for k, v in info["reward_terms"].items()})
             rows.append({k: float(v) for k, v in jax.device_get(row).items()})
             t2 = time.perf_counter()
+            if spec.trace:
+                merges.append(jax.device_get(merge_fn(params, info["sim_state"], info["events"])))
+                v = info["sim_state"].vehicles
+                traj.append(jax.device_get((v.x, v.v, v.lane, v.active)))
             decision_s.append(t1 - t0)
             step_s.append(t2 - t0)
             if progress is not None and (t + 1) % PROGRESS_EVERY == 0:
@@ -140,7 +149,12 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
     series["decision_ms"] = np.array(decision_s) * MS
     series["step_ms"] = np.array(step_s) * MS
     # the series carry every counter's per-step increase (``count_*``), as the fast simulator's do
-    summary = summarize(series, 1, len(rows), cfg.sim.step_length)
+    if spec.trace:
+        series["merge_x_sum"] = np.array([m["merge_x_sum"] for m in merges])
+        series["merge_bins"] = np.stack([m["merge_bins"] for m in merges])
+        summary = traffic_summary(series, 1, len(rows), cfg.sim.step_length)
+    else:
+        summary = summarize(series, 1, len(rows), cfg.sim.step_length)
     agent_steps = float(series["agent_steps"].sum())
     summary.update(
         seed=seed, method=cfg.env.method, penetration_rate=cfg.traffic.penetration_rate, teleports=teleports,
@@ -152,7 +166,10 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
         timed = series[name][1:] if len(rows) > 1 else series[name]  # step 0 compiles
         for q in LATENCY_QUANTILES:
             summary[f"{name}_p{q}"] = float(np.percentile(timed, q))
-    return dict(seed=seed, summary=summary, series=series)
+    result = dict(seed=seed, summary=summary, series=series)
+    if spec.trace:
+        result["trajectory"] = Trajectory(*(np.stack(a) for a in zip(*traj)))
+    return result
 
 
 # --------------------------------------------------------------------------------------------------
@@ -166,13 +183,21 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def write_seed(out: Path, result: dict) -> None:
     """``seed_<n>_series.csv`` (one row per step) and ``seed_<n>.json`` (the summary), each written atomically."""
-    seed, series = result["seed"], result["series"]
+    seed, series = result["seed"], dict(result["series"])
+    bins = series.pop("merge_bins", None)
+    if bins is not None:  # one column per bin
+        series.update({f"merge_bin_{i}": bins[:, i] for i in range(bins.shape[1])})
     names = list(series)
     table = np.column_stack([series[k] for k in names])
     csv = out / f"seed_{seed}_series.csv"
     tmp = csv.with_name(csv.name + ".tmp")
     np.savetxt(tmp, table, delimiter=",", header=",".join(names), comments="", fmt="%.6g")
     os.replace(tmp, csv)
+    if "trajectory" in result:
+        tmp = out / f"seed_{seed}_trajectory.tmp.npz"
+        np.savez_compressed(tmp, **{f.name: getattr(result["trajectory"], f.name)
+                                    for f in dataclasses.fields(result["trajectory"])})
+        os.replace(tmp, out / f"seed_{seed}_trajectory.npz")
     _atomic_write(out / f"seed_{seed}.json", json.dumps(result["summary"], indent=2, default=float))
 
 

@@ -355,5 +355,5 @@ def test_domain_randomisation_draws_per_environment_and_redraws_at_episode_start
     tau1 = np.asarray(ts.env_params.driver.tau)
     assert not np.allclose(tau0, tau1)
     assert float(np.sum(m["agent_steps"])) > 0
-    with pytest.raises(Exception, match="cannot be randomised"):
+    with pytest.raises(Exception, match="is not a driver parameter"):
         load_config(SMOKE, ["randomize.driver_params=[wheels]"])

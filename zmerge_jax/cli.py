@@ -4,6 +4,7 @@
     zmerge train --config configs/fast.yaml --method zmerge --out runs/NAME [--resume] [--max-minutes M]
     zmerge eval --checkpoint runs/NAME [--pr 0.6] [--episodes N] [--json]
     zmerge sumo-eval [--checkpoint runs/NAME | --policy keep|rule] [--pr 0.6] [--seeds 5] [--json]   (SUMO twin)
+    zmerge calibrate [--config configs/default.yaml] [--out results/calibration] [--write-config PATH]
 """
 from __future__ import annotations
 
@@ -67,8 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="steps per episode (default: the run's train.eval_steps)")
     ev.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's train.eval_seed)")
     ev.add_argument("--json", action="store_true", help="print the results as JSON")
-    from sumo_validate.cli import add_parser as add_sumo_eval  # SUMO itself is imported only when it runs
+    from sumo_validate.cli import add_calibrate_parser, add_parser as add_sumo_eval  # SUMO is imported when it runs
     add_sumo_eval(sub)
+    add_calibrate_parser(sub)
     return parser
 
 
@@ -102,34 +104,14 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    import jax
+    from zmerge_jax.training.loop import score_checkpoint
 
-    from zmerge_jax import config as config_mod
-    from zmerge_jax.rollout import policy_rollout
-    from zmerge_jax.training.checkpoint import load_policy
-    from zmerge_jax.training.loop import beats, evaluate_references, flat_summary
-    from zmerge_jax.training.train import Trainer
-
-    cfg, policy = load_policy(args.checkpoint)  # the run's configuration; the policy acts for every agent
-    t = cfg.train
-    train_over = dict(eval_envs=args.episodes or t.eval_envs, eval_steps=args.steps or t.eval_steps,
-                      eval_seed=t.eval_seed if args.seed is None else args.seed,
-                      eval_penetration_rate=t.eval_penetration_rate if args.pr is None else args.pr)
-    cfg = config_mod.replace(cfg, train=train_over)
-    trainer = Trainer.for_config(cfg)
-    key = jax.random.PRNGKey(cfg.train.eval_seed)
-    series = jax.jit(lambda k: policy_rollout(trainer.env, policy, trainer.eval_params, cfg.train.eval_envs,
-                                              cfg.train.eval_steps, k))(key)
-    results = {"learned": flat_summary(jax.device_get(series), cfg.train.eval_envs, cfg.train.eval_steps,
-                                       cfg.sim.step_length)}
-    results.update(evaluate_references(trainer, key))
-    out = dict(checkpoint=str(args.checkpoint), method=cfg.env.method, penetration_rate=cfg.train.eval_penetration_rate,
-               episodes=cfg.train.eval_envs, steps=cfg.train.eval_steps, seed=cfg.train.eval_seed, results=results,
-               beats_rule=beats(results["learned"], results["rule"]))
+    out = score_checkpoint(args.checkpoint, episodes=args.episodes, steps=args.steps, seed=args.seed, pr=args.pr)
+    results = out["results"]
     if args.json:
         print(json.dumps(out, indent=2, default=float))
     else:
-        print(format_comparison(results, f"{cfg.env.method} from {args.checkpoint} at PR {out['penetration_rate']}, "
+        print(format_comparison(results, f"{out['method']} from {args.checkpoint} at PR {out['penetration_rate']}, "
                                          f"{out['episodes']} episodes x {out['steps']} steps, seed {out['seed']}; "
                                          f"beats rule: {out['beats_rule']}"))
     return 0

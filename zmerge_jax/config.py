@@ -245,11 +245,104 @@ class RandomizeConfig:
     demand_spread: float = _f(0.0, 0.0, 0.9, doc="relative half-width of the mainline and ramp flow draws")
 
     def check(self, key: str) -> None:
-        allowed = [f.name for f in dataclasses.fields(DriverConfig) if f.type in ("float", float)]
-        unknown = [p for p in self.driver_params if p not in allowed]
-        if unknown:
-            raise ConfigError(f"{key}.driver_params: {', '.join(map(repr, unknown))} cannot be randomised; "
-                              f"allowed: {', '.join(allowed)}")
+        _check_driver_names(self.driver_params, f"{key}.driver_params")
+
+
+def _driver_float_params() -> list:
+    return [f.name for f in dataclasses.fields(DriverConfig) if f.type in ("float", float)]
+
+
+@dataclass(frozen=True)
+class SurrogateConfig:
+    """The fast simulator's own corrections to the human-driver model, fitted to SUMO (``zmerge calibrate``).
+
+    SUMO's vTypes always take ``driver.*``; the fast simulator uses ``driver.<p> x scales[i]`` for each
+    ``p = params[i]``. Empty (the default): the fast simulator drives with ``driver.*`` unchanged.
+    ``configs/calibrated.yaml`` holds fitted values (docs/sim2sim.md).
+    """
+
+    params: tuple = _f((), doc="driver.* parameters the fast simulator scales")
+    scales: tuple = _f((), doc="one factor > 0 per entry of params")
+
+    def check(self, key: str) -> None:
+        _check_driver_names(self.params, f"{key}.params")
+        if len(self.scales) != len(self.params):
+            raise ConfigError(f"{key}.scales needs one factor per entry of {key}.params: got {len(self.scales)} "
+                              f"for {len(self.params)}")
+        for i, s in enumerate(self.scales):
+            if isinstance(s, bool) or not isinstance(s, (int, float)) or not (math.isfinite(s) and s > 0):
+                raise ConfigError(f"{key}.scales[{i}] = {s!r} must be a number > 0")
+
+    def apply(self, driver: "DriverConfig") -> "DriverConfig":
+        """``driver`` as the fast simulator uses it."""
+        return dataclasses.replace(driver, **{p: getattr(driver, p) * float(s) for p, s in zip(self.params, self.scales)})
+
+
+def _check_driver_names(names: tuple, key: str) -> None:
+    allowed = _driver_float_params()
+    unknown = [p for p in names if p not in allowed]
+    if unknown:
+        raise ConfigError(f"{key}: {', '.join(map(repr, unknown))} is not a driver parameter; allowed: "
+                          f"{', '.join(allowed)}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{key} names a parameter twice: {list(names)}")
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """``zmerge calibrate``: fit ``surrogate`` to SUMO on human-driven traffic (docs/sim2sim.md).
+
+    SUMO runs ``fit_seeds`` at each demand level of ``fit_demands`` (a factor on both flows); the fast
+    simulator runs ``population`` scale vectors at once (vmap over parameters), ``envs`` roads each, and a
+    cross-entropy search in log-scale keeps the ``elites`` best for ``iterations`` rounds. The loss is the
+    mean of ((fast - SUMO) / tolerance)^2 over ``metrics`` and demand levels. The fit is then checked on
+    ``validate_seeds`` at ``fit_demands`` and ``validate_demands``, which it never saw.
+    """
+
+    params: tuple = _f(("lc_assertive", "lc_cooperative", "lc_cooperative_margin", "lc_speed_gain", "lc_keep_right"),
+                       doc="driver.* parameters to fit (as surrogate scales)")
+    scale_min: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="smallest scale searched")
+    scale_max: float = _f(10.0, 1.0, 1000.0, doc="largest scale searched (and driver.* ranges)")
+    fit_demands: tuple = _f((0.3, 1.0), doc="demand factors (x traffic flows) used for fitting")
+    validate_demands: tuple = _f((0.5, 1.25), doc="demand factors only used to check the fit")
+    fit_seeds: tuple = _f((1, 2, 3, 4, 5), doc="SUMO seeds used for fitting")
+    validate_seeds: tuple = _f((11, 12, 13, 14, 15), doc="SUMO seeds only used to check the fit")
+    penetration_rate: float = _f(0.0, 0.0, 1.0, doc="AV share of the calibration traffic (AVs drive as HVs)")
+    duration: float = _f(300.0, 1.0, 7200.0, doc="simulated seconds per run, from an empty road")
+    envs: int = _f(24, 1, 4096, doc="fast-simulator roads per demand level and candidate")
+    population: int = _f(32, 2, 4096, doc="candidates per search round")
+    elites: int = _f(6, 1, 4096, doc="best candidates kept per round")
+    iterations: int = _f(5, 1, 100, doc="search rounds")
+    init_spread: float = _f(0.5, 0.0, 10.0, lo_open=True, doc="std of the first round's log-scales")
+    metrics: tuple = _f(("average_speed_mps", "outflow_veh_per_h", "queue_accel_lane_mean", "queue_premerge_mean",
+                         "queue_ramp_mean", "ramp_success_rate_pct", "merge_x_mean_m", "lane_changes_per_veh"),
+                        doc="summary figures compared")
+    tolerances: tuple = _f((0.5, 150.0, 0.5, 0.5, 0.5, 10.0, 5.0, 0.05),
+                           doc="one scale per metric: a gap of this size costs 1")
+    seed: int = _f(0, 0, 2**31 - 1, doc="PRNG seed of the search and of the fast simulator's roads")
+
+    def check(self, key: str) -> None:
+        _check_driver_names(self.params, f"{key}.params")
+        if not self.params:
+            raise ConfigError(f"{key}.params must name at least one driver parameter")
+        if self.elites > self.population:
+            raise ConfigError(f"{key}.elites ({self.elites}) must be <= {key}.population ({self.population})")
+        if len(self.tolerances) != len(self.metrics):
+            raise ConfigError(f"{key}.tolerances needs one entry per metric: got {len(self.tolerances)} for "
+                              f"{len(self.metrics)}")
+        for name in ("fit_demands", "validate_demands", "tolerances"):
+            for i, v in enumerate(getattr(self, name)):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                    raise ConfigError(f"{key}.{name}[{i}] = {v!r} must be a number > 0")
+        if not self.fit_demands:
+            raise ConfigError(f"{key}.fit_demands must hold at least one demand factor")
+        for name in ("fit_seeds", "validate_seeds"):
+            seeds = getattr(self, name)
+            if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+                raise ConfigError(f"{key}.{name} must be a non-empty list of integers >= 0, got {list(seeds)}")
+        if set(self.fit_seeds) & set(self.validate_seeds):
+            raise ConfigError(f"{key}.validate_seeds must differ from {key}.fit_seeds: "
+                              f"{sorted(set(self.fit_seeds) & set(self.validate_seeds))} in both")
 
 
 @dataclass(frozen=True)
@@ -268,6 +361,8 @@ class Config:
     agent: AgentConfig = field(default_factory=AgentConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     randomize: RandomizeConfig = field(default_factory=RandomizeConfig)
+    surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
+    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
 
     def check(self, key: str) -> None:
         d = self.driver
@@ -278,6 +373,7 @@ class Config:
         if t.buffer_size < per_step:
             raise ConfigError(f"train.buffer_size ({t.buffer_size}) must hold one step of every slot: at least "
                               f"train.num_envs x traffic.max_vehicles = {per_step}")
+        validate(self.surrogate.apply(d), "driver (x surrogate.scales)")
         if t.eval_seed == self.seed:
             raise ConfigError(f"train.eval_seed must differ from seed ({self.seed}): evaluation roads are never "
                               "used in training")

@@ -115,11 +115,15 @@ class SimParams:
 
 
 def make_params(cfg: Config) -> SimParams:
-    """Float32 parameter pytree of ``cfg`` (the traced half of the configuration)."""
+    """Float32 parameter pytree of ``cfg`` (the traced half of the configuration).
+
+    The driver is ``cfg.driver`` with the fast simulator's ``cfg.surrogate`` scales applied (SUMO's vTypes
+    take ``cfg.driver`` itself).
+    """
     return SimParams(
         road=RoadParams(**_leafs_from(cfg.road, RoadParams, extra=dict(ramp_start=cfg.road.ramp_start))),
         traffic=TrafficParams(**_leafs_from(cfg.traffic, TrafficParams)),
-        driver=DriverParams(**_leafs_from(cfg.driver, DriverParams)),
+        driver=DriverParams(**_leafs_from(cfg.surrogate.apply(cfg.driver), DriverParams)),
         sim=SimStepParams(**_leafs_from(cfg.sim, SimStepParams)),
         metrics=MetricsParams(**_leafs_from(cfg.metrics, MetricsParams)),
         reward=RewardParams(**_leafs_from(cfg.reward, RewardParams)),

@@ -3,27 +3,42 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt  # figures are only saved: any backend, Agg where there is no display
+import numpy as np
 
 
-def space_time_diagram(traj, step_length: float, speed_limit: float, num_lanes: int, path: Path) -> Path:
-    """Scatter of (time, x) coloured by speed, one panel per lane (lane 0 = ramp + acceleration lane)."""
+def space_time_axes(axes, traj, step_length: float, speed_limit: float, num_lanes: int, label: str = ""):
+    """Draw ``traj`` into ``axes`` (one per lane, left lane first): (time, x) coloured by speed."""
     x, v, lane, active = (np.asarray(a) for a in (traj.x, traj.v, traj.lane, traj.active))
     t = np.broadcast_to(np.arange(x.shape[0])[:, None] * step_length, x.shape)
-    fig, axes = plt.subplots(1, num_lanes, figsize=(4.2 * num_lanes, 3.8), sharey=True, constrained_layout=True)
-    axes = np.atleast_1d(axes)
     sc = None
     for ln, ax in zip(range(num_lanes - 1, -1, -1), axes):
         m = active & (lane == ln)
         sc = ax.scatter(t[m], x[m], c=v[m], s=0.3, cmap="RdYlGn", vmin=0.0, vmax=speed_limit, rasterized=True)
-        ax.set_title("lane 0 (ramp + acceleration lane)" if ln == 0 else f"lane {ln}")
+        name = "lane 0 (ramp + acceleration lane)" if ln == 0 else f"lane {ln}"
+        ax.set_title(f"{label}: {name}" if label else name, fontsize=9)
         ax.set_xlabel("time [s]")
     axes[0].set_ylabel("x [m]")
+    return sc
+
+
+def space_time_diagram(traj, step_length: float, speed_limit: float, num_lanes: int, path: Path) -> Path:
+    """Scatter of (time, x) coloured by speed, one panel per lane (lane 0 = ramp + acceleration lane)."""
+    return space_time_grid({"": traj}, step_length, speed_limit, num_lanes, path)
+
+
+def space_time_grid(trajs: dict, step_length: float, speed_limit: float, num_lanes: int, path: Path | None = None):
+    """One row of lane panels per entry of ``trajs`` (label -> Trajectory), e.g. SUMO above the fast simulator.
+    Saved to ``path`` when given; returns the path, or the figure when there is none."""
+    rows = len(trajs)
+    fig, axes = plt.subplots(rows, num_lanes, figsize=(4.2 * num_lanes, 3.8 * rows), sharey=True, sharex=True,
+                             constrained_layout=True, squeeze=False)
+    sc = None
+    for row, (label, traj) in zip(axes, trajs.items()):
+        sc = space_time_axes(row, traj, step_length, speed_limit, num_lanes, label)
     fig.colorbar(sc, ax=axes, label="speed [m/s]")
+    if path is None:
+        return fig
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path

@@ -228,6 +228,40 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
     return summary
 
 
+def score_checkpoint(path: str | Path, episodes: int | None = None, steps: int | None = None, seed: int | None = None,
+                     pr: float | None = None, overrides: tuple = (), references: bool = True,
+                     duration: float | None = None) -> dict:
+    """A trained policy greedy on fresh evaluation roads of the fast simulator (``zmerge eval``).
+
+    The run's own configuration, with ``train.eval_*`` replaced by the arguments given and then the
+    ``section.key=value`` ``overrides`` (e.g. another ``surrogate``: the same policy in a calibrated
+    simulator). ``duration`` (s) sets the steps instead of ``steps``. ``references``: also the keep and rule
+    policies on the same roads.
+    """
+    from zmerge_jax.config import apply_overrides, from_dict, replace
+    from zmerge_jax.rollout import policy_rollout
+
+    cfg, policy = checkpoint.load_policy(path)  # the policy acts for every agent
+    t = cfg.train
+    if duration is not None:
+        steps = int(round(duration / cfg.sim.step_length))
+    cfg = replace(cfg, train=dict(eval_envs=episodes or t.eval_envs, eval_steps=steps or t.eval_steps,
+                                  eval_seed=t.eval_seed if seed is None else seed,
+                                  eval_penetration_rate=t.eval_penetration_rate if pr is None else pr))
+    cfg = from_dict(Config, apply_overrides(to_dict(cfg), list(overrides)))
+    trainer = Trainer.for_config(cfg)
+    t = cfg.train
+    key = jax.random.PRNGKey(t.eval_seed)
+    series = jax.jit(lambda k: policy_rollout(trainer.env, policy, trainer.eval_params, t.eval_envs,
+                                              t.eval_steps, k))(key)
+    results = {"learned": flat_summary(jax.device_get(series), t.eval_envs, t.eval_steps, cfg.sim.step_length)}
+    if references:
+        results.update(evaluate_references(trainer, key))
+    return dict(checkpoint=str(path), method=cfg.env.method, penetration_rate=t.eval_penetration_rate,
+                episodes=t.eval_envs, steps=t.eval_steps, seed=t.eval_seed, overrides=list(overrides), results=results,
+                beats_rule=beats(results["learned"], results["rule"]) if references else None)
+
+
 def beats(policy: dict, rule: dict) -> bool:
     """The issue's yardstick: higher ramp success and higher average speed, AV collision rate no higher."""
     def num(d, k):
@@ -240,9 +274,7 @@ def beats(policy: dict, rule: dict) -> bool:
 
 def plot_learning_curves(run_dir: str | Path) -> Path:
     """``learning_curve.png``: the evaluation's headline metrics over steps, with keep and rule as lines."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # only saved: any backend, Agg where there is no display
 
     run_dir = Path(run_dir)
     evals, train_rows = read_csv(run_dir / "eval.csv"), read_csv(run_dir / "train.csv")

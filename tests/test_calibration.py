@@ -1,0 +1,140 @@
+"""Calibration of the fast simulator to SUMO: the shared merge statistics, the loss, the surrogate scales,
+the batched runner and the whole ``zmerge calibrate`` on tiny settings against real SUMO."""
+import json
+import math
+import subprocess
+import sys
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from zmerge_jax.calibration import (FastRunner, loss, merge_stats, scale_bounds, scaled_params, search, simulate,
+                                    stack, traffic_summary)
+from zmerge_jax.config import ConfigError, load_config
+from zmerge_jax.types import StepEvents, make_params
+from tests.conftest import DEFAULT_CONFIG, ROOT
+
+TINY = ["calibrate.envs=2", "calibrate.duration=20", "calibrate.population=4", "calibrate.elites=2",
+        "calibrate.iterations=1", "calibrate.fit_demands=[1.0]", "calibrate.validate_demands=[0.5]",
+        "calibrate.fit_seeds=[1]", "calibrate.validate_seeds=[2]", "traffic.max_vehicles=64"]
+
+
+def test_merge_stats_bins_and_sum(small, quiet_params):
+    sim, _, _ = small
+    # three vehicles on lane 1 at x = 205, 250 and 299.9; the first and last merged in this step
+    state = sim.state_from_arrays(quiet_params, np.array([205.0, 250.0, 299.9]), np.array([10.0, 10.0, 10.0]),
+                                  np.array([1, 1, 1]))
+    merged = jnp.zeros(sim.num_slots, bool).at[0].set(True).at[2].set(True)
+    z = jnp.zeros(sim.num_slots, bool)
+    events = StepEvents(exited=z, collided=z, merged=merged, merge_success=merged, lane_change=merged.astype(jnp.int32),
+                        inserted=z, arrivals=jnp.zeros(sim.num_lanes, jnp.int32))
+    out = merge_stats(quiet_params, state, events, num_bins=10)  # 10 m bins over [200, 300]
+    np.testing.assert_array_equal(out["merge_bins"], [1, 0, 0, 0, 0, 0, 0, 0, 0, 1])
+    assert float(out["merge_x_sum"]) == pytest.approx(505.0 - 0.1, abs=1e-3)
+
+
+def test_traffic_summary_merge_figures():
+    t = 4
+    series = {k: np.zeros(t) for k in ("active", "speed_sum", "av_speed_sum", "av_active", "queue_accel",
+                                       "queue_premerge", "queue_ramp", "backlog", "abs_accel_sum", "above_comfort",
+                                       "above_acceptable", "jerk_sum", "jerk_count")}
+    series.update({f"count_{k}": np.zeros(t) for k in ("ramp_success", "ramp_failed", "collided", "av_collided",
+                                                        "av_inserted", "ramp_inserted", "exited", "inserted",
+                                                        "lane_changes")})
+    series["merge_bins"] = np.array([[1, 0], [0, 0], [1, 2], [0, 0]])
+    series["merge_x_sum"] = np.array([210.0, 0.0, 690.0, 0.0])
+    out = traffic_summary(series, 1, t, 0.1)
+    assert out["merges"] == 4 and out["merge_x_mean_m"] == pytest.approx(225.0)
+    assert out["merge_share"] == [0.5, 0.5]
+    series["merge_bins"] = np.zeros((t, 2))
+    assert math.isnan(traffic_summary(series, 1, t, 0.1)["merge_x_mean_m"])
+
+
+def test_loss_by_hand():
+    sumo = {1.0: dict(a=10.0, b=1.0), 0.5: dict(a=20.0, b=math.nan)}
+    fast = {1.0: dict(a=11.0, b=3.0), 0.5: dict(a=18.0, b=5.0)}
+    # (1/1)^2, (2/2)^2, (2/1)^2; b at 0.5 is skipped (SUMO undefined)
+    assert loss(fast, sumo, ("a", "b"), (1.0, 2.0)) == pytest.approx((1 + 1 + 4) / 3)
+    fast[1.0]["b"] = math.nan  # only the fast simulator undefined: 100
+    assert loss(fast, sumo, ("a", "b"), (1.0, 2.0)) == pytest.approx((1 + 100 + 4) / 3)
+
+
+def test_surrogate_scales_reach_the_fast_simulator_only(default_cfg):
+    from sumo_validate.network import vtype_attributes
+
+    cfg = load_config(DEFAULT_CONFIG, ["surrogate.params=[lc_assertive,lc_speed_gain]", "surrogate.scales=[0.5,2]"])
+    d = make_params(cfg).driver
+    assert float(d.lc_assertive) == pytest.approx(0.5) and float(d.lc_speed_gain) == pytest.approx(2.0)
+    assert float(d.tau) == pytest.approx(default_cfg.driver.tau)
+    assert vtype_attributes(cfg) == vtype_attributes(default_cfg)  # SUMO's drivers are the same
+    lo, hi = scale_bounds(cfg)
+    names = list(cfg.calibrate.params)
+    assert hi[names.index("lc_cooperative")] == pytest.approx(1.0)  # lc_cooperative <= 1
+    assert hi[names.index("lc_assertive")] == pytest.approx(cfg.calibrate.scale_max)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["surrogate.params=[lc_assertive]", "surrogate.scales=[]"], "needs one factor per entry"),
+    (["surrogate.params=[lc_assertive]", "surrogate.scales=[-1]"], "must be a number > 0"),
+    (["surrogate.params=[wheels]", "surrogate.scales=[1]"], "'wheels' is not a driver parameter"),
+    (["surrogate.params=[lc_cooperative]", "surrogate.scales=[3]"], "lc_cooperative = 3.0 is out of range"),
+    (["calibrate.elites=40"], "calibrate.elites (40) must be <= calibrate.population"),
+    (["calibrate.tolerances=[1]"], "calibrate.tolerances needs one entry per metric"),
+    (["calibrate.validate_seeds=[1]"], "must differ from calibrate.fit_seeds"),
+    (["calibrate.fit_demands=[0]"], "calibrate.fit_demands[0] = 0 must be a number > 0"),
+])
+def test_config_errors(overrides, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
+        load_config(DEFAULT_CONFIG, overrides)
+
+
+def test_simulate_groups_share_roads_and_trace_once(small):
+    sim, params, _ = small
+    run = jax.jit(chex.assert_max_traces(lambda p, k: simulate.__wrapped__(sim, p, k, 2, 30), n=1))
+    other = scaled_params(params, ("lc_assertive",), jnp.array([0.3]))
+    out = run(stack([params, other, params]), jax.random.PRNGKey(3))
+    for k, v in out.items():
+        np.testing.assert_array_equal(v[0], v[2], err_msg=k)  # same params, same roads: the same traffic
+    assert out["active"].shape == (3, 30) and out["merge_bins"].shape[:2] == (3, 30)
+    run(stack([other, other, params]), jax.random.PRNGKey(4))  # new values, same shapes: no retrace
+
+
+def test_search_finds_its_own_traffic(default_cfg):
+    """Targets made by the fast simulator itself at scale 1 on the search's own roads: the identity (round 0's
+    first candidate) has loss 0 and is the best."""
+    cfg = load_config(DEFAULT_CONFIG, TINY)
+    c = cfg.calibrate
+    targets = FastRunner(cfg, c.fit_demands, c.envs, c.duration, c.seed).run([np.ones(len(c.params))])[0]
+    result = search(cfg, targets, progress=False)
+    assert result["identity_loss"] == 0.0 and result["best_loss"] == 0.0
+    assert result["best_scales"] == [1.0] * len(c.params)
+    assert len(result["history"]) == c.iterations
+
+
+def test_zmerge_calibrate_end_to_end(tmp_path):
+    """The whole command on tiny settings, against real SUMO."""
+    out = tmp_path / "cal"
+    written = tmp_path / "calibrated.yaml"
+    args = [sys.executable, "-m", "zmerge_jax.cli", "calibrate", "--out", str(out), "--write-config", str(written),
+            "--no-progress", "--workers", "1"] + [a for o in TINY for a in ("--set", o)]
+    proc = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "fitted surrogate scales" in proc.stdout and "check loss, new demands" in proc.stdout
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["check"]["demands"] == [1.0, 0.5] and report["check"]["seeds"] == [2]
+    assert {r["demand"] for r in report["check"]["rows"]} == {1.0, 0.5}
+    assert set(report["check"]["losses"]) == {"fit demands", "new demands"}
+    seed_dir = out / "sumo_check" / "demand_1_pr_0"
+    assert (seed_dir / "seed_2_trajectory.npz").is_file()
+    header = (seed_dir / "seed_2_series.csv").read_text().splitlines()[0]
+    assert "merge_bin_0" in header and "merge_x_sum" in header
+    from sumo_validate.sim2sim import calibrated_config
+    fitted = calibrated_config(written)
+    assert fitted.surrogate.params == tuple(report["search"]["params"])
+    assert list(fitted.surrogate.scales) == pytest.approx(report["search"]["best_scales"], rel=1e-3)
+    bad = subprocess.run([sys.executable, "-m", "zmerge_jax.cli", "calibrate", "--set", "calibrate.elites=99"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and "calibrate.elites (99)" in bad.stderr

@@ -1,0 +1,204 @@
+"""Fitting the fast simulator to SUMO, and the traffic figures both simulators are compared on.
+
+The same definitions serve both sides of the sim-to-sim comparison (docs/sim2sim.md):
+
+- ``merge_stats``: where this step's merges happened (a count per bin of the acceleration lane and the sum
+  of the mergers' x), a pure function on the fixed-slot arrays that the SUMO twin fills as well;
+- ``traffic_summary``: ``metrics.summarize`` plus the merge figures (``merge_x_mean_m``, ``merge_share``);
+- ``loss``: the mean of ((fast - SUMO) / tolerance)^2 over the compared metrics and demand levels.
+
+The fast side runs many parameter sets at once: ``simulate`` vmaps ``G`` groups of parameters (candidate x
+demand level) over ``E`` roads each, with the same road keys in every group (common random numbers), so
+that candidates differ by their parameters and not by their luck. ``search`` is a cross-entropy search over
+the log of the ``surrogate`` scales (``CalibrateConfig``): each round draws ``population`` scale vectors,
+runs them all in one compiled call, and refits a Gaussian to the ``elites`` best.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from zmerge_jax.config import CalibrateConfig, Config, DriverConfig, replace
+from zmerge_jax.metrics import step_metrics, summarize
+from zmerge_jax.simulator import Simulator
+from zmerge_jax.types import SimParams, SimState, StepEvents
+
+MERGE_BINS = 10          # bins of the acceleration lane in ``merge_stats`` (10 m each on the default road)
+SPREAD_FLOOR = 0.05      # smallest std of a log-scale in the search (keeps a round from collapsing)
+
+
+def merge_stats(params: SimParams, state: SimState, events: StepEvents, num_bins: int = MERGE_BINS) -> dict:
+    """This step's merges: ``merge_bins`` (num_bins,) counts by x over [merge_start, accel_lane_end] and
+    ``merge_x_sum`` (the mergers' front-bumper x summed), on ``state`` = the snapshot after the step."""
+    road = params.road
+    x, merged = state.vehicles.x, events.merged
+    frac = (x - road.merge_start) / (road.accel_lane_end - road.merge_start)
+    b = jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
+    bins = jnp.sum((b[:, None] == jnp.arange(num_bins)) & merged[:, None], axis=0).astype(jnp.int32)
+    return dict(merge_bins=bins, merge_x_sum=jnp.sum(jnp.where(merged, x, 0.0)))
+
+
+def traffic_summary(series: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
+    """``metrics.summarize`` of ``series`` plus ``merge_x_mean_m`` (mean x of a merge) and ``merge_share``
+    (each bin's share of the merges) from ``merge_stats`` sums (``merge_bins`` (T, B), ``merge_x_sum`` (T,))."""
+    out = summarize({k: v for k, v in series.items() if k not in ("merge_bins", "merge_x_sum")},
+                    num_envs, num_steps, step_length)
+    bins = np.asarray(series["merge_bins"], np.float64).reshape(-1, np.shape(series["merge_bins"])[-1]).sum(axis=0)
+    merges = bins.sum()
+    out["merges"] = float(merges)
+    out["merge_x_mean_m"] = float(np.sum(series["merge_x_sum"]) / merges) if merges > 0 else math.nan
+    out["merge_share"] = (bins / merges if merges > 0 else np.full(bins.shape, math.nan)).tolist()
+    return out
+
+
+def _scan_traffic(sim: Simulator, params: SimParams, state: SimState, key, num_steps: int):
+    def body(s, k):
+        new, events = sim.step(k, s, params)
+        out = step_metrics(params, s, new, events, sim.num_lanes)
+        out.update(merge_stats(params, new, events))
+        return new, out
+
+    return jax.lax.scan(body, state, jax.random.split(key, num_steps))[1]
+
+
+@partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps"))
+def simulate(sim: Simulator, params: SimParams, key: jax.Array, num_envs: int, num_steps: int) -> dict:
+    """``G`` parameter groups (leaves with a leading G axis) x ``num_envs`` roads from an empty road.
+
+    Every group runs the same ``num_envs`` road keys. Returns the per-step metrics and merge stats of each
+    group summed over its roads: dict of (G, T) (``merge_bins``: (G, T, B)).
+    """
+    k_reset, k_run = jax.random.split(key)
+    reset_keys, run_keys = jax.random.split(k_reset, num_envs), jax.random.split(k_run, num_envs)
+
+    def group(p):
+        states = jax.vmap(sim.reset, in_axes=(0, None))(reset_keys, p)
+        per_env = jax.vmap(lambda s, k: _scan_traffic(sim, p, s, k, num_steps))(states, run_keys)
+        return {k: jnp.sum(v, axis=0) for k, v in per_env.items()}
+
+    return jax.vmap(group)(params)
+
+
+def stack(trees: list):
+    """One pytree with a leading axis from a list of equal-structured pytrees."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def demand_params(params: SimParams, factor) -> SimParams:
+    """``params`` with both demand flows multiplied by ``factor``."""
+    t = params.traffic
+    return params.replace(traffic=t.replace(mainline_flow=t.mainline_flow * factor, ramp_flow=t.ramp_flow * factor))
+
+
+def scaled_params(params: SimParams, names: tuple, scales) -> SimParams:
+    """``params`` with ``driver.<names[i]>`` multiplied by ``scales[i]``."""
+    d = params.driver
+    return params.replace(driver=d.replace(**{n: getattr(d, n) * scales[i] for i, n in enumerate(names)}))
+
+
+def scale_bounds(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of each calibrated parameter's scale: ``calibrate.scale_min/max``, narrowed so that the scaled
+    ``driver.*`` value stays inside its allowed range (``lc_cooperative`` <= 1)."""
+    c = cfg.calibrate
+    meta = {f.name: f.metadata for f in dataclasses.fields(DriverConfig)}
+    lo, hi = [], []
+    for name in c.params:
+        base = getattr(cfg.driver, name)
+        top = meta[name].get("hi")
+        hi.append(min(c.scale_max, top / base) if top is not None and base > 0 else c.scale_max)
+        lo.append(c.scale_min)
+    return np.asarray(lo), np.asarray(hi)
+
+
+def loss(fast: dict, sumo: dict, metrics: tuple, tolerances: tuple) -> float:
+    """Mean of ((fast - SUMO) / tolerance)^2 over ``metrics`` and the demand levels both dicts hold
+    (``{demand: summary}``; SUMO summaries hold means). A metric that SUMO leaves undefined (NaN, e.g. no
+    resolved ramp vehicle) is skipped; one that only the fast simulator leaves undefined costs 100."""
+    terms = []
+    for d, target in sumo.items():
+        for m, tol in zip(metrics, tolerances):
+            t, f = target[m], fast[d][m]
+            if not math.isfinite(t):
+                continue
+            terms.append(((f - t) / tol) ** 2 if math.isfinite(f) else 100.0)
+    return float(np.mean(terms)) if terms else math.nan
+
+
+class FastRunner:
+    """The fast simulator on ``demands`` x candidate scale vectors, one compiled call per batch size.
+
+    ``run(scales (P, K))`` -> per candidate ``{demand: traffic_summary}`` (with ``keep_series``, each also
+    holds its per-step ``series``, summed over the roads). The AVs (``penetration_rate``,
+    default ``calibrate.penetration_rate``) drive as HVs: the bare simulator has no agents.
+    """
+
+    def __init__(self, cfg: Config, demands: tuple, envs: int, duration: float, seed: int,
+                 penetration_rate: float | None = None):
+        pr = cfg.calibrate.penetration_rate if penetration_rate is None else penetration_rate
+        base = replace(cfg, surrogate=dict(params=[], scales=[]), traffic=dict(penetration_rate=pr))
+        self.cfg, self.demands, self.envs = base, tuple(demands), envs
+        self.sim, self.params = Simulator.from_config(base)
+        self.names = cfg.calibrate.params
+        self.num_steps = int(round(duration / base.sim.step_length))
+        self.key = jax.random.PRNGKey(seed)
+
+    def run(self, scales, keep_series: bool = False) -> list:
+        scales = np.asarray(scales, np.float32).reshape(-1, len(self.names))
+        groups = [demand_params(scaled_params(self.params, self.names, jnp.asarray(s)), d)
+                  for s in scales for d in self.demands]
+        series = jax.device_get(simulate(self.sim, stack(groups), self.key, self.envs, self.num_steps))
+        dt = self.cfg.sim.step_length
+        out = []
+        for i in range(len(scales)):
+            per_demand = {}
+            for j, d in enumerate(self.demands):
+                g = i * len(self.demands) + j
+                group = {k: v[g] for k, v in series.items()}
+                per_demand[d] = traffic_summary(group, self.envs, self.num_steps, dt)
+                if keep_series:
+                    per_demand[d]["series"] = group
+            out.append(per_demand)
+        return out
+
+
+def search(cfg: Config, targets: dict, progress: bool = True) -> dict:
+    """Cross-entropy search of the ``surrogate`` scales against SUMO ``targets`` (``{demand: summary}``).
+
+    Round 0's first candidate is the identity (all scales 1), so the uncalibrated loss is measured on the same
+    roads. Returns ``best_scales``, ``best_loss``, ``identity_loss`` and the per-round ``history``.
+    """
+    from tqdm import tqdm
+
+    c: CalibrateConfig = cfg.calibrate
+    lo, hi = scale_bounds(cfg)
+    log_lo, log_hi = np.log(lo), np.log(hi)
+    runner = FastRunner(cfg, tuple(targets), c.envs, c.duration, c.seed)
+    rng = np.random.default_rng(c.seed)
+    mu, sigma = np.zeros(len(c.params)), np.full(len(c.params), c.init_spread)
+    best = dict(loss=math.inf, scales=np.ones(len(c.params)))
+    identity_loss, history = math.nan, []
+    rounds = tqdm(range(c.iterations), desc="calibrate", unit="round", disable=not progress)
+    for r in rounds:
+        log_s = np.clip(mu + sigma * rng.standard_normal((c.population, len(c.params))), log_lo, log_hi)
+        if r == 0:
+            log_s[0] = 0.0
+        scales = np.exp(log_s)
+        losses = np.array([loss(f, targets, c.metrics, c.tolerances) for f in runner.run(scales)])
+        losses = np.where(np.isfinite(losses), losses, math.inf)
+        if r == 0:
+            identity_loss = float(losses[0])
+        order = np.argsort(losses)
+        elite = log_s[order[:c.elites]]
+        mu, sigma = elite.mean(axis=0), np.maximum(elite.std(axis=0), SPREAD_FLOOR)
+        if losses[order[0]] < best["loss"]:
+            best = dict(loss=float(losses[order[0]]), scales=scales[order[0]])
+        history.append(dict(round=r, best_loss=float(losses[order[0]]), median_loss=float(np.median(losses)),
+                            best_so_far=best["loss"], mean_scales=np.exp(mu).tolist()))
+        rounds.set_postfix(loss=f"{best['loss']:.3f}")
+    return dict(params=list(c.params), best_scales=[float(s) for s in best["scales"]], best_loss=best["loss"],
+                identity_loss=identity_loss, history=history)

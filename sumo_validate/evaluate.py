@@ -9,6 +9,11 @@ ready), *closed-loop step* = everything of one step (policy, profiler and decodi
 ``simulationStep``, reading SUMO back, reward, observation and metrics). The first step is left out of
 the latencies (it compiles).
 
+With ``EvalSpec.trace`` a run also records where ramp vehicles merge (``zmerge_jax.calibration.merge_stats``
+per step: ``merge_bin_<i>`` and ``merge_x_sum`` columns, ``merge_x_mean_m`` and ``merge_share`` in the
+summary) and every vehicle's trajectory (``seed_<n>_trajectory.npz``: x, v, lane, active per step and slot),
+for the sim-to-sim comparison (``sumo_validate.sim2sim``).
+
 ``run_seeds`` runs seeds in separate processes (``spawn``; libsumo is one SUMO per process), at most
 ``workers`` at a time, or as Ray tasks (``backend="ray"``). Each finished seed writes
 ``seed_<n>.json`` and ``seed_<n>_series.csv`` at once; ``results.json`` (per-seed summaries, mean and

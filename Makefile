@@ -10,7 +10,7 @@ DEMO_RUN   ?= results/demo-run
 # what make demo scores in SUMO (default: the run just trained), e.g. DEMO_SUMO="--policy rule"
 DEMO_SUMO  ?= --checkpoint $(DEMO_RUN)
 
-.PHONY: install test demo bench lint clean
+.PHONY: install test demo bench lint clean notebooks
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,10 @@ demo: install
 		$(if $(wildcard $(DEMO_RUN)/checkpoint.msgpack),--resume)
 	$(VENV)/bin/zmerge eval --checkpoint $(DEMO_RUN)
 	$(VENV)/bin/zmerge sumo-eval $(DEMO_SUMO) --seeds 2 --duration 120 --out results/demo/sumo
+
+# The sim-to-sim notebooks at full settings (figures and tables into docs/sim2sim/; about 30 min on 2 cores)
+notebooks: install
+	$(PY) notebooks/run.py
 
 lint: install
 	$(VENV)/bin/ruff check --select F,E9 zmerge_jax sumo_validate tests benchmarks

@@ -267,19 +267,37 @@ def transfer_scores(run_dir: str | Path, simulators: dict, sumo_seeds, duration:
                     show_progress: bool = False) -> dict:
     """One trained policy from an empty road for ``duration`` s: greedy in each fast simulator of
     ``simulators`` (name -> config overrides, e.g. ``surrogate_overrides``; ``episodes`` roads) and in SUMO
-    (``sumo_seeds``). Returns ``{"fast": {name: summary}, "sumo": {"mean", "std"}, "sumo_dir"}``."""
+    (``sumo_seeds``). Returns ``{"fast": {name: summary}, "sumo": {"mean", "std"}, "sumo_dir"}``.
+
+    The scores are kept in ``out/transfer.json`` with what they were computed from (the policy file's hash
+    and every setting); a later call with the same policy and settings returns them instead of scoring again.
+    """
+    import hashlib
+
     from zmerge_jax.training.loop import score_checkpoint
     from sumo_validate.evaluate import EvalSpec, run_seeds
 
+    out = Path(out)
+    policy_file = Path(run_dir) / "policy.msgpack"
+    basis = dict(policy_sha256=hashlib.sha256(policy_file.read_bytes()).hexdigest() if policy_file.is_file() else None,
+                 simulators={k: list(v) for k, v in simulators.items()}, sumo_seeds=list(sumo_seeds),
+                 duration=duration, episodes=episodes, sumo_overrides=list(sumo_overrides))
+    kept = out / "transfer.json"
+    if kept.is_file():
+        stored = json.loads(kept.read_text())
+        if stored.get("basis") == basis:
+            return stored["scores"]
     fast = {}
     for name, overrides in simulators.items():
         scored = score_checkpoint(run_dir, episodes=episodes, steps=None, overrides=tuple(overrides), references=False,
                                   duration=duration)
         fast[name] = scored["results"]["learned"]
     spec = EvalSpec(checkpoint=str(run_dir), overrides=tuple(sumo_overrides), duration=duration, settings=settings)
-    res = run_seeds(spec, list(sumo_seeds), Path(out), workers=workers, show_progress=show_progress)
+    res = run_seeds(spec, list(sumo_seeds), out, workers=workers, show_progress=show_progress)
     if res["failed"]:
         raise RuntimeError(f"SUMO seeds failed for {run_dir}: {res['failed']} (see {out})")
     agg = res["aggregate"]
-    return dict(fast=fast, sumo=dict(mean={k: v["mean"] for k, v in agg.items()}, std={k: v["std"] for k, v in agg.items()}),
-                sumo_dir=str(out))
+    scores = dict(fast=fast, sumo=dict(mean={k: v["mean"] for k, v in agg.items()},
+                                       std={k: v["std"] for k, v in agg.items()}), sumo_dir=str(out))
+    kept.write_text(json.dumps(dict(basis=basis, scores=scores), indent=2, default=float))
+    return scores

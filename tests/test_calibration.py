@@ -138,3 +138,23 @@ def test_zmerge_calibrate_end_to_end(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "zmerge_jax.cli", "calibrate", "--set", "calibrate.elites=99"],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert bad.returncode == 2 and "calibrate.elites (99)" in bad.stderr
+
+
+def test_transfer_scores_are_kept_and_reused_only_for_the_same_policy(tmp_path):
+    import hashlib
+
+    from sumo_validate.sim2sim import transfer_scores
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "policy.msgpack").write_bytes(b"policy bytes")
+    out = tmp_path / "scores"
+    out.mkdir()
+    basis = dict(policy_sha256=hashlib.sha256(b"policy bytes").hexdigest(), simulators={"fast": []}, sumo_seeds=[1],
+                 duration=10.0, episodes=2, sumo_overrides=[])
+    stored = dict(fast={"fast": {"ramp_success_rate_pct": 50.0}}, sumo=dict(mean={}, std={}), sumo_dir=str(out))
+    (out / "transfer.json").write_text(json.dumps(dict(basis=basis, scores=stored)))
+    assert transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2) == stored
+    (run / "policy.msgpack").write_bytes(b"another policy")  # retrained: scored again (and this is no checkpoint)
+    with pytest.raises(Exception):
+        transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2)

@@ -250,16 +250,18 @@ RANDOMIZE_OVERRIDES = ("randomize.enabled=true", "randomize.driver_spread=0.2", 
 
 
 def surrogate_overrides(cfg: Config | None) -> tuple:
-    """``--set`` overrides that give another config ``cfg``'s ``surrogate`` (none for None)."""
+    """``--set`` overrides that give another config ``cfg``'s ``surrogate`` (None: no surrogate, the plain
+    fast simulator)."""
     if cfg is None:
-        return ()
+        return ("surrogate.params=[]", "surrogate.scales=[]")
     s = cfg.surrogate
     return (f"surrogate.params=[{','.join(s.params)}]", f"surrogate.scales=[{','.join(repr(float(v)) for v in s.scales)}]")
 
 
 def variant_overrides(method: str, calibrated: Config | None = None, randomised: bool = False) -> tuple:
     """Training overrides of one transfer variant: the method, the calibrated surrogate, domain randomisation."""
-    return (f"env.method={method}",) + surrogate_overrides(calibrated) + (RANDOMIZE_OVERRIDES if randomised else ())
+    return ((f"env.method={method}",) + (surrogate_overrides(calibrated) if calibrated is not None else ())
+            + (RANDOMIZE_OVERRIDES if randomised else ()))
 
 
 def transfer_scores(run_dir: str | Path, simulators: dict, sumo_seeds, duration: float, out: Path, episodes: int,
@@ -269,8 +271,9 @@ def transfer_scores(run_dir: str | Path, simulators: dict, sumo_seeds, duration:
     ``simulators`` (name -> config overrides, e.g. ``surrogate_overrides``; ``episodes`` roads) and in SUMO
     (``sumo_seeds``). Returns ``{"fast": {name: summary}, "sumo": {"mean", "std"}, "sumo_dir"}``.
 
-    The scores are kept in ``out/transfer.json`` with what they were computed from (the policy file's hash
-    and every setting); a later call with the same policy and settings returns them instead of scoring again.
+    Each score is kept in ``out/transfer.json`` with what it was computed from (the policy file's hash and
+    its settings); a later call returns a kept score whose policy and settings are the same instead of
+    computing it again.
     """
     import hashlib
 
@@ -278,26 +281,32 @@ def transfer_scores(run_dir: str | Path, simulators: dict, sumo_seeds, duration:
     from sumo_validate.evaluate import EvalSpec, run_seeds
 
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     policy_file = Path(run_dir) / "policy.msgpack"
-    basis = dict(policy_sha256=hashlib.sha256(policy_file.read_bytes()).hexdigest() if policy_file.is_file() else None,
-                 simulators={k: list(v) for k, v in simulators.items()}, sumo_seeds=list(sumo_seeds),
-                 duration=duration, episodes=episodes, sumo_overrides=list(sumo_overrides))
-    kept = out / "transfer.json"
-    if kept.is_file():
-        stored = json.loads(kept.read_text())
-        if stored.get("basis") == basis:
-            return stored["scores"]
-    fast = {}
-    for name, overrides in simulators.items():
-        scored = score_checkpoint(run_dir, episodes=episodes, steps=None, overrides=tuple(overrides), references=False,
-                                  duration=duration)
-        fast[name] = scored["results"]["learned"]
-    spec = EvalSpec(checkpoint=str(run_dir), overrides=tuple(sumo_overrides), duration=duration, settings=settings)
-    res = run_seeds(spec, list(sumo_seeds), out, workers=workers, show_progress=show_progress)
-    if res["failed"]:
-        raise RuntimeError(f"SUMO seeds failed for {run_dir}: {res['failed']} (see {out})")
-    agg = res["aggregate"]
-    scores = dict(fast=fast, sumo=dict(mean={k: v["mean"] for k, v in agg.items()},
-                                       std={k: v["std"] for k, v in agg.items()}), sumo_dir=str(out))
-    kept.write_text(json.dumps(dict(basis=basis, scores=scores), indent=2, default=float))
-    return scores
+    policy = hashlib.sha256(policy_file.read_bytes()).hexdigest() if policy_file.is_file() else None
+    kept_file = out / "transfer.json"
+    kept = json.loads(kept_file.read_text()) if kept_file.is_file() else {}
+
+    def score(name: str, basis: dict, compute):
+        basis = dict(policy_sha256=policy, duration=duration, **basis)
+        if kept.get(name, {}).get("basis") != basis:
+            kept[name] = dict(basis=basis, score=compute())
+            kept_file.write_text(json.dumps(kept, indent=2, default=float))
+        return kept[name]["score"]
+
+    def fast_score(overrides):
+        return score_checkpoint(run_dir, episodes=episodes, overrides=tuple(overrides), references=False,
+                                duration=duration)["results"]["learned"]
+
+    def sumo_score():
+        spec = EvalSpec(checkpoint=str(run_dir), overrides=tuple(sumo_overrides), duration=duration, settings=settings)
+        res = run_seeds(spec, list(sumo_seeds), out, workers=workers, show_progress=show_progress)
+        if res["failed"]:
+            raise RuntimeError(f"SUMO seeds failed for {run_dir}: {res['failed']} (see {out})")
+        agg = res["aggregate"]
+        return dict(mean={k: v["mean"] for k, v in agg.items()}, std={k: v["std"] for k, v in agg.items()})
+
+    fast = {name: score(f"fast:{name}", dict(overrides=list(ov), episodes=episodes), lambda ov=ov: fast_score(ov))
+            for name, ov in simulators.items()}
+    sumo = score("sumo", dict(seeds=list(sumo_seeds), overrides=list(sumo_overrides)), sumo_score)
+    return dict(fast=fast, sumo=sumo, sumo_dir=str(out))

@@ -150,11 +150,12 @@ def test_transfer_scores_are_kept_and_reused_only_for_the_same_policy(tmp_path):
     (run / "policy.msgpack").write_bytes(b"policy bytes")
     out = tmp_path / "scores"
     out.mkdir()
-    basis = dict(policy_sha256=hashlib.sha256(b"policy bytes").hexdigest(), simulators={"fast": []}, sumo_seeds=[1],
-                 duration=10.0, episodes=2, sumo_overrides=[])
-    stored = dict(fast={"fast": {"ramp_success_rate_pct": 50.0}}, sumo=dict(mean={}, std={}), sumo_dir=str(out))
-    (out / "transfer.json").write_text(json.dumps(dict(basis=basis, scores=stored)))
-    assert transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2) == stored
+    base = dict(policy_sha256=hashlib.sha256(b"policy bytes").hexdigest(), duration=10.0)
+    kept = {"fast:fast": dict(basis=dict(base, overrides=[], episodes=2), score={"ramp_success_rate_pct": 50.0}),
+            "sumo": dict(basis=dict(base, seeds=[1], overrides=[]), score=dict(mean={"x": 1.0}, std={"x": 0.0}))}
+    (out / "transfer.json").write_text(json.dumps(kept))
+    got = transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2)
+    assert got["fast"] == {"fast": {"ramp_success_rate_pct": 50.0}} and got["sumo"]["mean"] == {"x": 1.0}
     (run / "policy.msgpack").write_bytes(b"another policy")  # retrained: scored again (and this is no checkpoint)
     with pytest.raises(Exception):
         transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2)

@@ -67,6 +67,29 @@ def env_sharding(num_envs: int):
     return NamedSharding(Mesh(np.array(devices), ("env",)), PartitionSpec("env"))
 
 
+def per_device(fn, sharding, replicated: tuple[int, ...] = ()):
+    """``fn`` run on each device's share of the environments (``jax.shard_map`` over ``sharding``'s mesh).
+
+    Every argument and output of ``fn`` carries a leading environment axis, except the positional
+    arguments numbered in ``replicated``, which every device gets whole. Each device then steps only its
+    own environments with local gathers: under plain SPMD partitioning the flattened gathers of
+    ``dynamics.gather`` (environment axis folded into the slot axis) made XLA move data between devices.
+    ``fn`` must treat environments independently (it is the vmapped step). With ``sharding`` None, ``fn``.
+    """
+    if sharding is None:
+        return fn
+
+    def specs(*args):
+        return tuple(jax.sharding.PartitionSpec() if i in replicated else sharding.spec for i in range(len(args)))
+
+    def run(*args):
+        # check_vma off: the step's loops start from constants (replicated) and carry per-device values
+        return jax.shard_map(fn, mesh=sharding.mesh, in_specs=specs(*args), out_specs=sharding.spec,
+                             check_vma=False)(*args)
+
+    return run
+
+
 def env_step_metrics(env, params: SimParams, state, reward, done, info) -> dict:
     """One environment step's scalars: the simulator's ``step_metrics`` plus the agents' reward sums (total and
     per term), agent-steps, dones and invalid-action counts."""
@@ -119,15 +142,23 @@ class ChunkedRollout:
         self.env, self.policy = env, policy
         self.sharding = env_sharding(num_envs)
 
-        def chunk(states, env_keys):
+        def local_chunk(states, env_keys):
+            """The chunk of the environments given (all, or one device's share): final states, and per-step
+            metrics summed over them and the first one's trajectory, each with a leading axis of 1."""
             def one(s, k):
                 if env is None:
                     return scan_steps(sim, params, s, k, chunk_steps, record=record_env0)
                 return scan_env_steps(env, policy, params, s, k, chunk_steps, record=record_env0)
             final, (m, traj) = jax.vmap(one)(states, env_keys)
-            sums = {k: jnp.sum(v, axis=0) for k, v in m.items()}
-            traj0 = jax.tree.map(lambda a: a[0], traj) if record_env0 else None
+            sums = {k: jnp.sum(v, axis=0, keepdims=True) for k, v in m.items()}
+            traj0 = jax.tree.map(lambda a: a[:1], traj) if record_env0 else None
             return final, sums, traj0
+
+        def chunk(states, env_keys):
+            final, sums, traj0 = per_device(local_chunk, self.sharding)(states, env_keys)
+            # one row per device: the environment sums add up, env 0 is the first device's first
+            sums = {k: jnp.sum(v, axis=0) for k, v in sums.items()}
+            return final, sums, jax.tree.map(lambda a: a[0], traj0)
 
         self._chunk = jax.jit(chunk)
         reset = sim.reset if env is None else env.reset

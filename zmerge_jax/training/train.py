@@ -12,8 +12,9 @@ One step: the agents' observations are packed (all active AV slots of all enviro
 exploring policy acts, every environment steps, the agents' transitions go to the shared buffer and
 ``updates_per_step`` gradient steps follow once the buffer holds ``learning_starts`` transitions.
 Agents beyond ``capacity`` in one step (counted in ``agents_dropped``) keep (IDM) and store nothing.
-The environment batch is sharded over the available devices (``rollout.env_sharding``); the learner and
-the buffer are replicated.
+The environment batch is sharded over the available devices (``rollout.env_sharding``) and every device
+steps its own environments (``rollout.per_device``, a ``shard_map``); the packing of agents, the acting
+networks, the learner and the buffer are global (replicated), as with one device.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ from flax import struct
 from zmerge_jax.config import Config
 from zmerge_jax.env import EnvState, MergeEnv
 from zmerge_jax.methods import KEEP
-from zmerge_jax.rollout import env_sharding, env_step_metrics, policy_rollout
+from zmerge_jax.rollout import env_sharding, env_step_metrics, per_device, policy_rollout
 from zmerge_jax.training.buffer import ReplayBuffer, Transition, buffer_add, buffer_init, buffer_sample
 from zmerge_jax.training.networks import NUM_PARAMS, make_action
 from zmerge_jax.training.pdqn import PDQN, Learner
@@ -146,10 +147,17 @@ class Trainer:
         action, packed = act_packed(agent_fn, obs, env_state.agents, capacity, self.env.limits)
         keys = jax.random.split(key, obs.shape[0])
         p_axis = 0 if params_batched else None
-        obs2, env_state2, reward, done, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, p_axis))(
-            keys, env_state, action, params)
-        metrics = jax.vmap(lambda p, s, r, d, i: env_step_metrics(self.env, p, s, r, d, i), in_axes=(p_axis, 0, 0, 0, 0))(
-            params, env_state, reward, done, info)
+
+        def step_envs(keys, env_state, action, params):
+            """Every environment's step and metrics (per device's share of them, under sharding)."""
+            obs2, env_state2, reward, done, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, p_axis))(
+                keys, env_state, action, params)
+            metrics = jax.vmap(lambda p, s, r, d, i: env_step_metrics(self.env, p, s, r, d, i),
+                               in_axes=(p_axis, 0, 0, 0, 0))(params, env_state, reward, done, info)
+            return obs2, env_state2, reward, done, info, metrics
+
+        obs2, env_state2, reward, done, info, metrics = per_device(
+            step_envs, self.sharding, replicated=() if params_batched else (3,))(keys, env_state, action, params)
         metrics = {k: jnp.sum(v) for k, v in metrics.items()}
         metrics["agents_dropped"] = jnp.sum(env_state.agents) - jnp.sum(packed[1])
         return obs2, env_state2, reward, done, info, packed, metrics

@@ -107,7 +107,8 @@ def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     in_range = veh.active & (jnp.abs(veh.x - params.road.merge_start) <= params.v2x.v2x_range)
     rsu = jnp.where(in_range[:, None] & rsu_visible, rsu, 0.0)
     # Built column by column, (42, N), and transposed once: XLA writes each column as one vectorised
-    # pass instead of choosing a source per entry of an (N, 42) concatenation.
+    # pass instead of choosing a source per entry of an (N, 42) concatenation. Each column is masked
+    # before the stack: masking the stacked table fused the select into the transpose (slower, BENCHMARKS.md).
     cols = list(rsu.T) + list(feats)
     for k, nb in enumerate(neighbours):
         j = jnp.maximum(nb.slot, 0)
@@ -115,7 +116,7 @@ def observe(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
         present = nb.exists & (jnp.abs(dx) <= params.v2x.v2v_range)
         values = [take(f, j) for f in feats] + [dx / params.v2x.v2v_range]
         cols += [jnp.where(present, value, missing) for value, missing in zip(values, MISSING_NEIGHBOUR[k])]
-    return jnp.where(veh.active[None, :], jnp.stack(cols), 0.0).T
+    return jnp.stack([jnp.where(veh.active, col, 0.0) for col in cols]).T
 
 
 @struct.dataclass

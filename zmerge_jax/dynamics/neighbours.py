@@ -136,9 +136,9 @@ def lane_neighbours(layout: KeyLayout, sorted_keys, offsets=(1, -1)):
 
     Equal to ``own_lane_neighbours`` and to ``find_neighbours`` at the slot's own (lane, x) in lane + offset
     (where that lane exists; masks like ``lanes_adjacent`` are the caller's, e.g. with ``restrict``). The
-    searches run in sorted order with queries made from the keys themselves, and one scatter puts every
-    column back in slot order, so the results come out of one kernel (which XLA does not recompute in
-    each consumer). Returns a tuple of ``Neighbour`` of shape (N,): leader, follower, then per offset.
+    searches run in sorted order with queries made from the keys themselves, and one scatter per column puts
+    it back in slot order, so each result is stored once (XLA does not recompute a scatter in each
+    consumer). Returns a tuple of ``Neighbour`` of shape (N,): leader, follower, then per offset.
     """
     n = sorted_keys.shape[-1]
     slot = layout.slot(sorted_keys)
@@ -158,5 +158,8 @@ def lane_neighbours(layout: KeyLayout, sorted_keys, offsets=(1, -1)):
         lead_ok = ok & (pos < n) & (layout.lane(lead_key) == target)
         foll_ok = ok & (pos >= 1) & (layout.lane(foll_key) == target)
         cols += [jnp.where(lead_ok, layout.slot(lead_key), -1), jnp.where(foll_ok, layout.slot(foll_key), -1)]
-    table = scatter_set(jnp.full((n, len(cols)), -1, jnp.int32), jnp.where(valid, slot, n), jnp.stack(cols, -1))
-    return tuple(Neighbour(table[:, k], table[:, k] >= 0) for k in range(len(cols)))
+    # One scatter per column: a single (N, K) scatter of the stacked columns was slower (XLA fused every
+    # column's search into the stack, one scalar pass over N x K entries; BENCHMARKS.md).
+    dest = jnp.where(valid, slot, n)
+    in_slot_order = (scatter_set(jnp.full((n,), -1, jnp.int32), dest, col) for col in cols)
+    return tuple(Neighbour(col, col >= 0) for col in in_slot_order)

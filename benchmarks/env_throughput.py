@@ -3,7 +3,8 @@
 Default demand at PR 0.6 (the paper's), method zmerge, 128 slots; after a warm-up, ``--steps`` steps are
 timed for each size. The reference, in the same process and on the same warmed-up states, is the bare
 simulator (AVs as HVs, no observation, action or reward): the ratio env/simulator is the comparable
-number.
+number within one version of the simulator; across versions compare the ratio to the *reference kernel*
+of ``sim_throughput.py`` (a bare IDM step, unchanged between versions), also run on the same states.
 
     python benchmarks/env_throughput.py [--envs 64 1024 4096] [--steps 300] [--host-devices 2] [--json]
 """
@@ -24,7 +25,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from sim_throughput import machine, time_call  # noqa: E402
+from sim_throughput import machine, reference_kernel, time_call  # noqa: E402
 from zmerge_jax.agents.reference import random_policy  # noqa: E402
 from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.env import MergeEnv  # noqa: E402
@@ -54,6 +55,8 @@ def main(argv=None):
         dt, (_, sums, _) = time_call(timed.run_chunk, carry, jax.random.PRNGKey(2), repeat=args.repeat)
         bare = ChunkedRollout(env.sim, params, n_envs, args.steps)
         dt_sim, (_, sums_sim, _) = time_call(bare.run_chunk, carry[1].sim, jax.random.PRNGKey(2), repeat=args.repeat)
+        ref = reference_kernel(env.sim, params, args.steps)
+        dt_ref, (_, ref_active) = time_call(ref, carry[1].sim.vehicles, repeat=args.repeat)
         veh = float(np.sum(sums["active"]))
         row = dict(envs=n_envs, devices=len(jax.devices()), steps=args.steps,
                    mean_active=veh / (n_envs * args.steps),
@@ -62,12 +65,15 @@ def main(argv=None):
                    agent_steps_per_s=float(np.sum(sums["agent_steps"])) / dt,
                    simulator_vehicle_steps_per_s=float(np.sum(sums_sim["active"])) / dt_sim)
         row["ratio_to_simulator"] = row["vehicle_steps_per_s"] / row["simulator_vehicle_steps_per_s"]
+        row["reference_vehicle_steps_per_s"] = float(np.sum(ref_active)) / dt_ref
+        row["ratio_to_reference"] = row["vehicle_steps_per_s"] / row["reference_vehicle_steps_per_s"]
         rows.append(row)
         if not args.json:
             print(f"envs {n_envs:5d}: {row['vehicle_steps_per_s'] / 1e6:5.2f} M vehicle-steps/s, "
                   f"{row['env_steps_per_s']:8.0f} env-steps/s, {row['agent_steps_per_s'] / 1e6:5.2f} M agent-steps/s "
                   f"({row['mean_agents']:.1f} agents, {row['mean_active']:.1f} vehicles per env); bare simulator "
-                  f"{row['simulator_vehicle_steps_per_s'] / 1e6:.2f} M (ratio {row['ratio_to_simulator']:.2f})",
+                  f"{row['simulator_vehicle_steps_per_s'] / 1e6:.2f} M (ratio {row['ratio_to_simulator']:.2f}); reference "
+                  f"{row['reference_vehicle_steps_per_s'] / 1e6:.2f} M (ratio {row['ratio_to_reference']:.3f})",
                   flush=True)
     result = dict(benchmark="env_throughput", date=time.strftime("%Y-%m-%d"), machine=machine(),
                   jax=jax.__version__, method=args.method, rows=rows)

@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from zmerge_jax.config import CalibrateConfig, Config, DriverConfig, replace
-from zmerge_jax.metrics import step_metrics, summarize
+from zmerge_jax.metrics import summarize
+from zmerge_jax.rollout import scan_steps
 from zmerge_jax.simulator import Simulator
 from zmerge_jax.types import SimParams, SimState, StepEvents
 
@@ -56,16 +57,6 @@ def traffic_summary(series: dict, num_envs: int, num_steps: int, step_length: fl
     return out
 
 
-def _scan_traffic(sim: Simulator, params: SimParams, state: SimState, key, num_steps: int):
-    def body(s, k):
-        new, events = sim.step(k, s, params)
-        out = step_metrics(params, s, new, events, sim.num_lanes)
-        out.update(merge_stats(params, new, events))
-        return new, out
-
-    return jax.lax.scan(body, state, jax.random.split(key, num_steps))[1]
-
-
 @partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps"))
 def simulate(sim: Simulator, params: SimParams, key: jax.Array, num_envs: int, num_steps: int) -> dict:
     """``G`` parameter groups (leaves with a leading G axis) x ``num_envs`` roads from an empty road.
@@ -78,7 +69,7 @@ def simulate(sim: Simulator, params: SimParams, key: jax.Array, num_envs: int, n
 
     def group(p):
         states = jax.vmap(sim.reset, in_axes=(0, None))(reset_keys, p)
-        per_env = jax.vmap(lambda s, k: _scan_traffic(sim, p, s, k, num_steps))(states, run_keys)
+        per_env = jax.vmap(lambda s, k: scan_steps(sim, p, s, k, num_steps, extra=merge_stats)[1][0])(states, run_keys)
         return {k: jnp.sum(v, axis=0) for k, v in per_env.items()}
 
     return jax.vmap(group)(params)

@@ -29,11 +29,16 @@ class Trajectory:
 
 
 def scan_steps(sim: Simulator, params: SimParams, state: SimState, key: jax.Array, num_steps: int,
-               record: bool = False):
-    """``num_steps`` steps of one environment; returns (final state, (metrics dict of (T,), Trajectory|None))."""
+               record: bool = False, extra=None):
+    """``num_steps`` steps of one environment; returns (final state, (metrics dict of (T,), Trajectory|None)).
+
+    ``extra(params, new_state, events) -> dict``: more per-step figures, added to the metrics.
+    """
     def body(s, k):
         new, events = sim.step(k, s, params)
         m = step_metrics(params, s, new, events, sim.num_lanes)
+        if extra is not None:
+            m.update(extra(params, new, events))
         traj = Trajectory(new.vehicles.x, new.vehicles.v, new.vehicles.lane, new.vehicles.active) if record else None
         return new, (m, traj)
 

@@ -34,7 +34,8 @@ demo: install
 	$(VENV)/bin/zmerge eval --checkpoint $(DEMO_RUN)
 	$(VENV)/bin/zmerge sumo-eval $(DEMO_SUMO) --seeds 2 --duration 120 --out results/demo/sumo
 
-# The sim-to-sim notebooks at full settings (figures and tables into docs/sim2sim/; about 30 min on 2 cores)
+# The sim-to-sim notebooks at full settings (figures and tables into docs/sim2sim/): measured 16 + 27 min on a
+# shared 2-core machine, with the 16 policies of notebook 02 already trained (runs/fast-*)
 notebooks: install
 	$(PY) notebooks/run.py
 

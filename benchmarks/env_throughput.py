@@ -43,8 +43,9 @@ def main(argv=None):
     parser.add_argument("--host-devices", type=int, default=1)
     parser.add_argument("--method", default="zmerge")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     args = parser.parse_args(argv)
-    cfg = load_config(ROOT / "configs" / "default.yaml", [f"env.method={args.method}", "env.episode_steps=100000"])
+    cfg = load_config(ROOT / "configs" / "default.yaml", [f"env.method={args.method}", "env.episode_steps=100000", *args.set])
     env, params = MergeEnv.from_config(cfg)
     rows = []
     for n_envs in args.envs:

@@ -113,13 +113,14 @@ def main(argv=None):
     parser.add_argument("--warmup", type=int, default=600, help="steps to fill the road before timing")
     parser.add_argument("--config", default=str(ROOT / "configs" / "default.yaml"))
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     parser.add_argument("--profile", action="store_true", help="time each stage at the largest size")
     parser.add_argument("--host-devices", type=int, default=1,
                         help="split the CPU into this many XLA devices and shard the environments over them")
     parser.add_argument("--repeat", type=int, default=3, help="timed repetitions per size (best is kept)")
     args = parser.parse_args(argv)
 
-    cfg = load_config(args.config, ["traffic.penetration_rate=0.0"])
+    cfg = load_config(args.config, ["traffic.penetration_rate=0.0", *args.set])
     sim, params = Simulator.from_config(cfg)
     rows = []
     for n_envs in args.envs:

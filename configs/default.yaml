@@ -38,6 +38,9 @@ driver:                     # SUMO defaults for IDM; LC2013-like lane changing
 sim:
   step_length: 0.1
   collision_min_gap_factor: 0.0   # physical overlap (SUMO --collision.mingap-factor 0)
+  view_slots: 48            # batches step their emptier roads on 48-slot views (same results; 0 = off)
+  view_min_envs: 64         # ... from this many environments
+  view_large_share: 0.125   # share of a batch stepped on all slots (the fullest roads)
 metrics:
   queue_speed: 2.0          # queue = consecutive vehicles below this speed
   stop_speed: 0.1           # a ramp vehicle below this on the acceleration lane has stopped

@@ -107,6 +107,10 @@ class SimConfig:
 
     step_length: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="simulation step dt, s")
     collision_min_gap_factor: float = _f(0.0, 0.0, 1.0, doc="collision when gap < factor x minGap (0 = physical overlap)")
+    view_slots: int = _f(48, 0, 4096, doc="slots of the compacted views that batches of environments are stepped "
+                         "on where they have room (0 or >= traffic.max_vehicles: off; same results, docs/model.md)")
+    view_min_envs: int = _f(64, 1, 2**31 - 1, doc="batches of fewer environments step all slots")
+    view_large_share: float = _f(0.125, 0.0, 1.0, lo_open=True, doc="share of a batch stepped on all slots")
 
 
 @dataclass(frozen=True)
@@ -374,6 +378,10 @@ class Config:
             raise ConfigError(f"train.buffer_size ({t.buffer_size}) must hold one step of every slot: at least "
                               f"train.num_envs x traffic.max_vehicles = {per_step}")
         validate(self.surrogate.apply(d), "driver (x surrogate.scales)")
+        views = self.sim.view_slots
+        if views and views <= self.road.num_lanes:
+            raise ConfigError(f"sim.view_slots ({views}) must be 0 (off) or more than the {self.road.num_lanes} "
+                              "lanes (a view keeps a free slot per lane); from traffic.max_vehicles up it is off")
         if t.eval_seed == self.seed:
             raise ConfigError(f"train.eval_seed must differ from seed ({self.seed}): evaluation roads are never "
                               "used in training")

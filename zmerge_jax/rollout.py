@@ -45,6 +45,34 @@ def scan_steps(sim: Simulator, params: SimParams, state: SimState, key: jax.Arra
     return jax.lax.scan(body, state, jax.random.split(key, num_steps))
 
 
+def scan_steps_envs(sim: Simulator, params: SimParams, states: SimState, env_keys: jax.Array, num_steps: int,
+                    record: bool = False, extra=None, params_batched: bool = False):
+    """``scan_steps`` of a batch of environments (leading axis E on ``states``, ``env_keys`` and, if
+    ``params_batched``, ``params``), stepped together by ``Simulator.step_envs``.
+
+    The same results as ``jax.vmap`` of ``scan_steps`` (each environment draws from its own key the same
+    way), with the outputs' leading axes (E, T).
+    """
+    p_axis = 0 if params_batched else None
+    step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
+
+    def per_env(p, s, new, events):
+        m = step_metrics(p, s, new, events, sim.num_lanes)
+        if extra is not None:
+            m.update(extra(p, new, events))
+        return m
+
+    def body(s, k):
+        new, events = sim.step_envs(k, s, params, params_batched=params_batched)
+        m = jax.vmap(per_env, in_axes=(p_axis, 0, 0, 0))(params, s, new, events)
+        v = new.vehicles
+        traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
+        return new, (m, traj)
+
+    final, out = jax.lax.scan(body, states, step_keys)
+    return final, jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), out)
+
+
 @partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps", "params_batched"))
 def rollout(sim: Simulator, key: jax.Array, params: SimParams, num_envs: int, num_steps: int,
             params_batched: bool = False):
@@ -55,8 +83,8 @@ def rollout(sim: Simulator, key: jax.Array, params: SimParams, num_envs: int, nu
     p_axis = 0 if params_batched else None
     key_reset, key_run = jax.random.split(key)
     states = jax.vmap(sim.reset, in_axes=(0, p_axis))(jax.random.split(key_reset, num_envs), params)
-    run = jax.vmap(lambda p, s, k: scan_steps(sim, p, s, k, num_steps)[0:2], in_axes=(p_axis, 0, 0))
-    final, (metrics, _) = run(params, states, jax.random.split(key_run, num_envs))
+    final, (metrics, _) = scan_steps_envs(sim, params, states, jax.random.split(key_run, num_envs), num_steps,
+                                          params_batched=params_batched)
     return final, metrics
 
 
@@ -124,6 +152,27 @@ def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_st
     return jax.lax.scan(body, carry, jax.random.split(key, num_steps))
 
 
+def scan_env_steps_envs(env, policy, params: SimParams, carry, env_keys: jax.Array, num_steps: int,
+                        record: bool = False):
+    """``scan_env_steps`` of a batch of environments (leading axis E on ``carry`` and ``env_keys``), stepped
+    together by ``MergeEnv.step_envs``: the same results as ``jax.vmap`` of ``scan_env_steps``, with the
+    outputs' leading axes (E, T)."""
+    step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
+
+    def body(c, keys):
+        obs, state = c
+        k_policy, k_step = jnp.swapaxes(jax.vmap(jax.random.split)(keys), 0, 1)
+        action = jax.vmap(policy, in_axes=(0, 0, 0, None))(k_policy, obs, state, params)
+        obs2, state2, reward, done, info = env.step_envs(k_step, state, action, params)
+        m = jax.vmap(lambda s, r, d, i: env_step_metrics(env, params, s, r, d, i))(state, reward, done, info)
+        v = state2.sim.vehicles
+        traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
+        return (obs2, state2), (m, traj)
+
+    final, out = jax.lax.scan(body, carry, step_keys)
+    return final, jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), out)
+
+
 def policy_rollout(env, policy, params: SimParams, num_envs: int, num_steps: int, key: jax.Array):
     """``policy`` on ``num_envs`` fresh roads for ``num_steps`` steps: ``env_step_metrics`` per step (T,),
     summed over the environments. The evaluation of learned and reference policies alike."""
@@ -150,11 +199,11 @@ class ChunkedRollout:
         def local_chunk(states, env_keys):
             """The chunk of the environments given (all, or one device's share): final states, and per-step
             metrics summed over them and the first one's trajectory, each with a leading axis of 1."""
-            def one(s, k):
-                if env is None:
-                    return scan_steps(sim, params, s, k, chunk_steps, record=record_env0)
-                return scan_env_steps(env, policy, params, s, k, chunk_steps, record=record_env0)
-            final, (m, traj) = jax.vmap(one)(states, env_keys)
+            if env is None:
+                final, (m, traj) = scan_steps_envs(sim, params, states, env_keys, chunk_steps, record=record_env0)
+            else:
+                final, (m, traj) = scan_env_steps_envs(env, policy, params, states, env_keys, chunk_steps,
+                                                       record=record_env0)
             sums = {k: jnp.sum(v, axis=0, keepdims=True) for k, v in m.items()}
             traj0 = jax.tree.map(lambda a: a[:1], traj) if record_env0 else None
             return final, sums, traj0

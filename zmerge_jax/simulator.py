@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from zmerge_jax import compaction
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.gather import scatter_min, take
@@ -30,17 +31,28 @@ class Simulator:
 
     num_slots: int = 128
     num_lanes: int = 3
+    key_slots: int = 0      # slots the packed keys are laid out for (0: num_slots); a view keeps its road's
+    view_slots: int = 0     # ``step_envs``: slots of a compacted view (0: off; ``compaction``)
+    view_min_envs: int = 64
+    large_share: float = 0.125
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
-        sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes)
+        c = cfg.sim
+        sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes, view_slots=c.view_slots,
+                  view_min_envs=c.view_min_envs, large_share=c.view_large_share)
         if cfg.road.length + 50.0 > sim.layout.max_x:
             raise ValueError(f"road.length {cfg.road.length} too long for the packed keys (max {sim.layout.max_x:.0f} m)")
         return sim, make_params(cfg)
 
     @property
     def layout(self) -> KeyLayout:
-        return KeyLayout.make(self.num_slots, self.num_lanes)
+        return KeyLayout.make(self.key_slots or self.num_slots, self.num_lanes)
+
+    @property
+    def view(self) -> "Simulator":
+        """The simulator of a compacted view: ``view_slots`` slots, this road's key layout."""
+        return Simulator(num_slots=self.view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots)
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: SimParams) -> SimState:
@@ -220,3 +232,26 @@ class Simulator:
         new_state = SimState(vehicles=veh, sorted_keys=keys, backlog=backlog, step=state.step + 1,
                              next_id=next_id, counters=counters)
         return new_state, events
+
+    def step_envs(self, keys: jax.Array, states: SimState, params: SimParams, control: VehicleControl | None = None,
+                  params_batched: bool = False) -> tuple[SimState, StepEvents]:
+        """``step`` of a batch of environments (every leaf with a leading axis E; ``params`` too if
+        ``params_batched``): the same results as ``jax.vmap(step)``, computed on compacted slot views where
+        the environments have room (``compaction``; with ``view_slots`` set and E >= ``view_min_envs``)."""
+        def full_one(p, k, s, c):
+            return self.step(k, s, p, c)
+
+        num_envs = states.step.shape[0]
+        if not 0 < self.view_slots < self.num_slots or num_envs < self.view_min_envs:
+            p_axis = 0 if params_batched else None
+            return jax.vmap(full_one, in_axes=(p_axis, 0, 0, None if control is None else 0))(params, keys, states,
+                                                                                               control)
+        view, k_slots = self.view, self.view_slots
+
+        def view_one(p, k, s, c):
+            new, events = view.step(k, compaction.state_view(s, k_slots), p, compaction.view(c, k_slots))
+            return (compaction.state_unview(compaction.empty_after_step(s.vehicles), new),
+                    compaction.events_unview(events, self.num_slots))
+
+        return compaction.step_batch(full_one, view_one, self.view_slots, self.num_lanes, self.large_share,
+                                     states.vehicles.active, params, params_batched, keys, states, control)

@@ -113,7 +113,8 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     ok = want & (first < n)
     slot = jnp.where(ok, first, n)  # n = dropped
 
-    is_av = jax.random.bernoulli(key_type, traffic.penetration_rate, (num_lanes,))
+    # (L,) stored once: XLA would otherwise recompute the random bits in every per-slot consumer.
+    is_av = materialize(jax.random.bernoulli(key_type, traffic.penetration_rate, (num_lanes,)))
     ids = next_id + jnp.cumsum(ok) - 1
 
     # The lanes take distinct slots: each field is a per-slot select over the lanes, no scatter.

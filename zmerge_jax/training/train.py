@@ -150,8 +150,8 @@ class Trainer:
 
         def step_envs(keys, env_state, action, params):
             """Every environment's step and metrics (per device's share of them, under sharding)."""
-            obs2, env_state2, reward, done, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, p_axis))(
-                keys, env_state, action, params)
+            obs2, env_state2, reward, done, info = self.env.step_envs(keys, env_state, action, params,
+                                                                      params_batched=params_batched)
             metrics = jax.vmap(lambda p, s, r, d, i: env_step_metrics(self.env, p, s, r, d, i),
                                in_axes=(p_axis, 0, 0, 0, 0))(params, env_state, reward, done, info)
             return obs2, env_state2, reward, done, info, metrics

@@ -1,0 +1,126 @@
+"""A batch of environments stepped on compacted slot views: the same results, fewer slots to compute.
+
+A road holds up to ``num_slots`` vehicles (128, enough for a jammed segment), but at the default demand
+most environments carry about 20 to 45 and a few jam up to about 75 (BENCHMARKS.md). Every pass of the
+step runs over all slots, so most of the work is on empty ones. New vehicles take the lowest free slots,
+so the vehicles of a road that is not jammed sit in its first slots. ``step_batch`` steps a batch of E
+environments in two buckets:
+
+- the E - L environments whose vehicles all sit in the first ``view_slots`` slots with room for one
+  insertion per lane there (at most ``view_slots - num_lanes`` vehicles) on a *view*: those first slots;
+- the other L = ceil(E x ``large_share``) on all slots;
+
+and falls back to all slots for the whole batch in a step where more than L environments do not fit a
+view. A view keeps every rule of the full step: it holds every vehicle, slot numbers are the same (ties
+broken by slot are broken the same way), the packed keys keep the full road's bit layout
+(``Simulator.key_slots``, so positions quantise the same), and it holds the lowest free slots, so
+insertion (at most one vehicle per lane per step, into the lowest free slots) fills the same slots. The
+slots past a view are empty throughout the step; they get what the full step leaves in an empty slot
+(zero speed, acceleration and lane-change desires; no events). Randomness is drawn per environment
+(arrivals and vehicle types per lane), so an environment's draws do not depend on its bucket.
+``tests/test_compaction.py`` checks the results against stepping all slots.
+
+The buckets are chosen per step from the state, so a batch is one ``lax.cond`` (all branches compiled,
+one runs). This is why it works on a batch rather than under ``vmap``: under ``vmap`` of a per-environment
+step the condition would be batched and XLA would run every branch.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from zmerge_jax.dynamics.neighbours import INACTIVE_KEY
+from zmerge_jax.types import SimState, StepEvents, VehicleState
+
+
+def bucket_sizes(num_envs: int, large_share: float) -> tuple[int, int]:
+    """(environments on a view, environments on all slots) for a batch of ``num_envs``."""
+    large = min(num_envs, max(1, math.ceil(num_envs * large_share)))
+    return num_envs - large, large
+
+
+def fits_view(active, view_slots: int, num_lanes: int):
+    """() bool: every vehicle of the road (``active`` (N,)) is in the first ``view_slots`` slots, with a free
+    slot there for an insertion in every lane."""
+    beyond = jnp.arange(active.shape[-1]) >= view_slots
+    return ~jnp.any(active & beyond) & (jnp.sum(active) <= view_slots - num_lanes)
+
+
+def view(tree, view_slots: int):
+    """The first ``view_slots`` slots of every (N, ...) leaf of ``tree``."""
+    return jax.tree.map(lambda a: a[:view_slots], tree)
+
+
+def put_back(base, part):
+    """``base`` with its first slots replaced by the view's values ``part``, leaf by leaf; a leaf of the same
+    shape in both (a per-environment value) is ``part``'s."""
+    def one(b, p):
+        return p if b.shape == p.shape else jnp.concatenate([p, b[p.shape[0]:]])
+    return jax.tree.map(one, base, part)
+
+
+def state_view(state: SimState, view_slots: int) -> SimState:
+    """One environment's state on its first ``view_slots`` slots (its active keys sort first and all fit)."""
+    return state.replace(vehicles=view(state.vehicles, view_slots), sorted_keys=state.sorted_keys[:view_slots])
+
+
+def empty_after_step(veh: VehicleState) -> VehicleState:
+    """What a step leaves in slots that are empty before and after it (``Simulator.step``)."""
+    z = jnp.zeros_like(veh.v)
+    return veh.replace(v=z, accel=z, speed_gain_left=z, speed_gain_right=z, keep_right=z,
+                       merge_blocked=jnp.zeros_like(veh.merge_blocked))
+
+
+def state_unview(base: VehicleState, part: SimState) -> SimState:
+    """The full state after a step computed on a view: the view's slots, then ``base``'s (e.g.
+    ``empty_after_step`` of the state before)."""
+    n, k = base.x.shape[-1], part.sorted_keys.shape[-1]
+    keys = jnp.concatenate([part.sorted_keys, jnp.full((n - k,), INACTIVE_KEY, jnp.int32)])
+    return part.replace(vehicles=put_back(base, part.vehicles), sorted_keys=keys)
+
+
+def events_unview(part: StepEvents, num_slots: int) -> StepEvents:
+    """The step's events on all slots (none past the view)."""
+    base = jax.tree.map(lambda a: jnp.zeros((num_slots,) + a.shape[1:], a.dtype), part)
+    return put_back(base.replace(arrivals=part.arrivals), part)
+
+
+def step_batch(full_one, view_one, view_slots: int, num_lanes: int, large_share: float, active, params,
+               params_batched: bool, *args):
+    """A batch of per-environment steps, ``full_one(params, *args)`` on all slots or ``view_one`` on a view.
+
+    Every leaf of ``args`` (and of ``params`` if ``params_batched``) has a leading environment axis E;
+    ``active`` (E, N) are the vehicles at the start of the step. E - L environments that fit a view
+    (``fits_view``) go on views, the other L on all slots; in a step where more than L do not fit, all go on
+    all slots. Returns what ``jax.vmap(full_one)`` returns, in the batch's order.
+    """
+    p_axis = 0 if params_batched else None
+
+    def batch(fn):
+        def run(p, *a):
+            return jax.vmap(fn, in_axes=(p_axis,) + (0,) * len(a))(p, *a)
+        return run
+
+    full, on_view = batch(full_one), batch(view_one)
+    fits = jax.vmap(lambda a: fits_view(a, view_slots, num_lanes))(active)
+    n_view, _ = bucket_sizes(fits.shape[0], large_share)
+    if n_view == 0:
+        return full(params, *args)
+    order = jnp.argsort(~fits, stable=True)  # the environments that fit first
+    inverse = jnp.argsort(order)
+
+    def split(p, *a):
+        def part(sel, tree):
+            return jax.tree.map(lambda x: x[sel], tree)
+        p_view, p_full = (part(order[:n_view], p), part(order[n_view:], p)) if params_batched else (p, p)
+        # The barrier keeps XLA from fusing (and recomputing) the buckets' steps into the reassembly.
+        out_view, out_full = jax.lax.optimization_barrier((on_view(p_view, *part(order[:n_view], a)),
+                                                           full(p_full, *part(order[n_view:], a))))
+        # Each leaf concatenated once, then gathered in the batch's order: a plain row gather (a gather
+        # through the concatenation would choose its source per element).
+        both = jax.lax.optimization_barrier(jax.tree.map(lambda u, w: jnp.concatenate([u, w]), out_view, out_full))
+        return jax.tree.map(lambda x: x[inverse], both)
+
+    return jax.lax.cond(jnp.sum(fits) >= n_view, split, full, params, *args)

@@ -41,6 +41,7 @@ sim:
   view_slots: 48            # batches step their emptier roads on 48-slot views (same results; 0 = off)
   view_min_envs: 64         # ... from this many environments
   view_large_share: 0.125   # share of a batch stepped on all slots (the fullest roads)
+  block_envs: 512           # chunked rollouts step larger batches block by block (cache; 0 = all at once)
 metrics:
   queue_speed: 2.0          # queue = consecutive vehicles below this speed
   stop_speed: 0.1           # a ramp vehicle below this on the acceleration lane has stopped

@@ -11,7 +11,7 @@ from zmerge_jax import compaction
 from zmerge_jax.agents.reference import random_policy
 from zmerge_jax.config import load_config
 from zmerge_jax.env import MergeEnv
-from zmerge_jax.rollout import rollout, scan_env_steps, scan_env_steps_envs, scan_steps_envs
+from zmerge_jax.rollout import ChunkedRollout, rollout, scan_env_steps, scan_env_steps_envs, scan_steps_envs
 from zmerge_jax.simulator import Simulator
 
 from conftest import DEFAULT_CONFIG
@@ -122,3 +122,12 @@ def test_environment_on_views_matches_all_slots():
         carry, keys)
     assert np.asarray(on[1][0]["agent_steps"]).sum() > 1000
     _assert_same(on, ref, rtol=1e-4, atol=1e-3)
+
+
+def test_chunked_rollout_block_by_block_equals_all_at_once(small):
+    sim, params, _ = small
+    results = []
+    for block in (0, 4):
+        run = ChunkedRollout(dataclasses.replace(sim, block_envs=block), params, 8, 60, record_env0=True)
+        results.append(run.run_chunk(run.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1)))
+    _assert_same(results[0], results[1], rtol=1e-6, atol=1e-4)

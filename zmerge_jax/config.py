@@ -111,6 +111,8 @@ class SimConfig:
                          "on where they have room (0 or >= traffic.max_vehicles: off; same results, docs/model.md)")
     view_min_envs: int = _f(64, 1, 2**31 - 1, doc="batches of fewer environments step all slots")
     view_large_share: float = _f(0.125, 0.0, 1.0, lo_open=True, doc="share of a batch stepped on all slots")
+    block_envs: int = _f(512, 0, 2**31 - 1, doc="chunked rollouts run larger batches (per device) block by block "
+                         "of this many environments, for the cache (0 = all at once; same results)")
 
 
 @dataclass(frozen=True)

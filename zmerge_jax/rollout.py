@@ -196,17 +196,36 @@ class ChunkedRollout:
         self.env, self.policy = env, policy
         self.sharding = env_sharding(num_envs)
 
-        def local_chunk(states, env_keys):
-            """The chunk of the environments given (all, or one device's share): final states, and per-step
-            metrics summed over them and the first one's trajectory, each with a leading axis of 1."""
+        def block_chunk(states, env_keys):
+            """The chunk of one block of environments: final states, per-step metrics summed over them, and the
+            first one's trajectory."""
             if env is None:
                 final, (m, traj) = scan_steps_envs(sim, params, states, env_keys, chunk_steps, record=record_env0)
             else:
                 final, (m, traj) = scan_env_steps_envs(env, policy, params, states, env_keys, chunk_steps,
                                                        record=record_env0)
-            sums = {k: jnp.sum(v, axis=0, keepdims=True) for k, v in m.items()}
-            traj0 = jax.tree.map(lambda a: a[:1], traj) if record_env0 else None
+            sums = {k: jnp.sum(v, axis=0) for k, v in m.items()}
+            traj0 = jax.tree.map(lambda a: a[0], traj) if record_env0 else None
             return final, sums, traj0
+
+        def local_chunk(states, env_keys):
+            """The chunk of the environments given (all, or one device's share), block by block of
+            ``sim.block_envs`` (each block's whole chunk runs before the next: its state stays in the cache):
+            final states, and per-step metrics summed over them and the first one's trajectory, each with a
+            leading axis of 1."""
+            n = env_keys.shape[0]
+            blocks = n // sim.block_envs if sim.block_envs and n % sim.block_envs == 0 else 1
+            if blocks == 1:
+                final, sums, traj0 = block_chunk(states, env_keys)
+            else:
+                def split(a):
+                    return a.reshape((blocks, n // blocks) + a.shape[1:])
+                final, sums, traj0 = jax.lax.map(lambda b: block_chunk(*b), jax.tree.map(split, (states, env_keys)))
+                final = jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), final)
+                sums = {k: jnp.sum(v, axis=0) for k, v in sums.items()}
+                traj0 = jax.tree.map(lambda a: a[0], traj0)
+            return (final, {k: v[None] for k, v in sums.items()},
+                    jax.tree.map(lambda a: a[None], traj0) if record_env0 else None)
 
         def chunk(states, env_keys):
             final, sums, traj0 = per_device(local_chunk, self.sharding)(states, env_keys)

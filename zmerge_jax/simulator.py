@@ -35,12 +35,13 @@ class Simulator:
     view_slots: int = 0     # ``step_envs``: slots of a compacted view (0: off; ``compaction``)
     view_min_envs: int = 64
     large_share: float = 0.125
+    block_envs: int = 0     # ``ChunkedRollout``: environments per block of a chunk (0: all at once)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
         c = cfg.sim
         sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes, view_slots=c.view_slots,
-                  view_min_envs=c.view_min_envs, large_share=c.view_large_share)
+                  view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs)
         if cfg.road.length + 50.0 > sim.layout.max_x:
             raise ValueError(f"road.length {cfg.road.length} too long for the packed keys (max {sim.layout.max_x:.0f} m)")
         return sim, make_params(cfg)

@@ -20,20 +20,28 @@ import numpy as np
 
 from zmerge_jax.config import Config, load_config, replace, to_dict
 
+from sumo_validate.parity import TRAFFIC_METRICS
 from sumo_validate.settings import SumoSettings
 
-GAP_METRICS = (
-    ("average_speed_mps", "mean speed, m/s", "{:.2f}"),
-    ("outflow_veh_per_h", "outflow, veh/h", "{:.0f}"),
-    ("mean_vehicles_on_road", "vehicles on the segment", "{:.1f}"),
-    ("queue_accel_lane_mean", "queue, acceleration lane, veh", "{:.2f}"),
-    ("queue_premerge_mean", "queue, pre-merging mainline, veh", "{:.2f}"),
-    ("queue_ramp_mean", "queue, on-ramp, veh", "{:.2f}"),
-    ("ramp_success_rate_pct", "ramp success, %", "{:.1f}"),
-    ("merge_x_mean_m", "mean merge position x, m", "{:.1f}"),
-    ("lane_changes_per_veh", "lane changes per vehicle", "{:.3f}"),
-    ("mean_abs_accel_mps2", "|a| mean, m/s^2", "{:.2f}"),
-)
+# (label, format) of each metric the sim-to-sim tables show: the parity study's traffic labels, and these.
+METRIC_LABELS = {key: (label, fmt) for key, label, fmt in TRAFFIC_METRICS} | {
+    "ramp_success_rate_pct": ("ramp success, %", "{:.1f}"),
+    "merge_x_mean_m": ("mean merge position x, m", "{:.1f}"),
+    "av_average_speed_mps": ("AV mean speed, m/s", "{:.2f}"),
+    "av_collision_rate_pct": ("AV collisions, %", "{:.2f}"),
+    "reward_per_agent_step": ("reward per agent-step", "{:.3f}"),
+    "invalid_action_share_pct": ("actions replaced by the profiler, %", "{:.1f}"),
+}
+
+
+def metric_rows(*keys) -> tuple:
+    """(key, label, format) rows of ``keys`` for the tables (``METRIC_LABELS``)."""
+    return tuple((key,) + METRIC_LABELS[key] for key in keys)
+
+
+GAP_METRICS = metric_rows("average_speed_mps", "outflow_veh_per_h", "mean_vehicles_on_road", "queue_accel_lane_mean",
+                          "queue_premerge_mean", "queue_ramp_mean", "ramp_success_rate_pct", "merge_x_mean_m",
+                          "lane_changes_per_veh", "mean_abs_accel_mps2")
 
 
 def demand_overrides(cfg: Config, factor: float, penetration_rate: float) -> tuple:
@@ -234,15 +242,9 @@ def calibrated_config(path: str | Path, base: Config | None = None) -> Config:
 # --------------------------------------------------------------------------------------------------
 # Policy transfer: trained policies scored in the fast simulator and in SUMO
 # --------------------------------------------------------------------------------------------------
-TRANSFER_METRICS = (
-    ("ramp_success_rate_pct", "ramp success, %", "{:.1f}"),
-    ("average_speed_mps", "mean speed, m/s", "{:.2f}"),
-    ("av_average_speed_mps", "AV mean speed, m/s", "{:.2f}"),
-    ("av_collision_rate_pct", "AV collisions, %", "{:.2f}"),
-    ("share_above_comfort_pct", "|a| > 1.47 m/s^2, %", "{:.1f}"),
-    ("reward_per_agent_step", "reward per agent-step", "{:.3f}"),
-    ("invalid_action_share_pct", "actions replaced by the profiler, %", "{:.1f}"),
-)
+TRANSFER_METRICS = metric_rows("ramp_success_rate_pct", "average_speed_mps", "av_average_speed_mps",
+                               "av_collision_rate_pct", "share_above_comfort_pct", "reward_per_agent_step",
+                               "invalid_action_share_pct")
 # Domain randomisation of the transfer study (docs/sim2sim.md): drivers and demand +-20 % per training episode.
 RANDOMIZE_OVERRIDES = ("randomize.enabled=true", "randomize.driver_spread=0.2", "randomize.demand_spread=0.2",
                        "randomize.driver_params=[accel,decel,tau,min_gap,lc_assertive,lc_cooperative_margin,"

@@ -87,14 +87,18 @@ def events_unview(part: StepEvents, num_slots: int) -> StepEvents:
     return put_back(base.replace(arrivals=part.arrivals), part)
 
 
-def step_batch(full_one, view_one, view_slots: int, num_lanes: int, large_share: float, active, params,
-               params_batched: bool, *args):
+def step_batch(full_one, view_one, unview_one, view_slots: int, num_lanes: int, large_share: float, active,
+               params, params_batched: bool, *args):
     """A batch of per-environment steps, ``full_one(params, *args)`` on all slots or ``view_one`` on a view.
 
     Every leaf of ``args`` (and of ``params`` if ``params_batched``) has a leading environment axis E;
-    ``active`` (E, N) are the vehicles at the start of the step. E - L environments that fit a view
-    (``fits_view``) go on views, the other L on all slots; in a step where more than L do not fit, all go on
-    all slots. Returns what ``jax.vmap(full_one)`` returns, in the batch's order.
+    ``active`` (E, N) are the vehicles at the start of the step. ``view_one(params, *args)`` steps one
+    environment on its view and ``unview_one(params, args, out)`` turns its outputs into those on all slots.
+
+    Every environment is stepped on its view in place (the batch keeps its order); the L that do not fit
+    (``fits_view``), topped up with fitting ones, are gathered and stepped on all slots too, and each output
+    leaf takes their rows in one pass. In a step where more than L do not fit, all go on all slots. Returns
+    what ``jax.vmap(full_one)`` returns, in the batch's order.
     """
     p_axis = 0 if params_batched else None
 
@@ -105,22 +109,32 @@ def step_batch(full_one, view_one, view_slots: int, num_lanes: int, large_share:
 
     full, on_view = batch(full_one), batch(view_one)
     fits = jax.vmap(lambda a: fits_view(a, view_slots, num_lanes))(active)
-    n_view, _ = bucket_sizes(fits.shape[0], large_share)
+    num_envs = fits.shape[0]
+    n_view, _ = bucket_sizes(num_envs, large_share)
     if n_view == 0:
         return full(params, *args)
-    order = jnp.argsort(~fits, stable=True)  # the environments that fit first
-    inverse = jnp.argsort(order)
+    enough = jnp.sum(fits) >= n_view
 
-    def split(p, *a):
-        def part(sel, tree):
-            return jax.tree.map(lambda x: x[sel], tree)
-        p_view, p_full = (part(order[:n_view], p), part(order[n_view:], p)) if params_batched else (p, p)
-        # The barrier keeps XLA from fusing (and recomputing) the buckets' steps into the reassembly.
-        out_view, out_full = jax.lax.optimization_barrier((on_view(p_view, *part(order[:n_view], a)),
-                                                           full(p_full, *part(order[n_view:], a))))
-        # Each leaf concatenated once, then gathered in the batch's order: a plain row gather (a gather
-        # through the concatenation would choose its source per element).
-        both = jax.lax.optimization_barrier(jax.tree.map(lambda u, w: jnp.concatenate([u, w]), out_view, out_full))
-        return jax.tree.map(lambda x: x[inverse], both)
+    # The views' outputs leave a ``cond`` of their own, so they are stored once on the view's slots: XLA's
+    # CPU backend would otherwise fuse the step into the assembly on all slots below and recompute it there
+    # for every output leaf (an optimization barrier does not stop that; it is removed before fusion).
+    def skip(p, *a):
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(on_view, p, *a))
+    out_view = jax.lax.cond(enough, on_view, skip, params, *args)
 
-    return jax.lax.cond(jnp.sum(fits) >= n_view, split, full, params, *args)
+    def split(p, out_view, *a):
+        order = jnp.argsort(~fits, stable=True)   # the environments that fit first; the last L go on all slots
+        rank = jnp.argsort(order) - n_view        # each environment's row among those L (negative: none)
+        on_all = rank >= 0
+        row = jnp.maximum(rank, 0)
+
+        def part(tree):
+            return jax.tree.map(lambda x: x[order[n_view:]], tree)
+        out_full = full(part(p) if params_batched else p, *part(a))
+        unviewed = jax.vmap(unview_one, in_axes=(p_axis, 0, 0))(p, a, out_view)
+
+        def select(v, f):
+            return jnp.where(on_all.reshape((num_envs,) + (1,) * (v.ndim - 1)), f[row], v)
+        return jax.tree.map(select, unviewed, out_full)
+
+    return jax.lax.cond(enough, split, lambda p, _, *a: full(p, *a), params, out_view, *args)

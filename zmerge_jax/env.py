@@ -168,26 +168,41 @@ class MergeEnv:
         return obs_out, next_state, reward, done, info
 
     def step_envs(self, keys: jax.Array, states: EnvState, actions: HybridAction, params: SimParams,
-                  params_batched: bool = False):
+                  params_batched: bool = False, reduce=None):
         """``step`` of a batch of environments (leading axis E on every leaf; on ``params`` too if
         ``params_batched``): the same results as ``jax.vmap(step)``, computed on compacted slot views where
         the environments have room (``compaction``, ``Simulator.step_envs``). A lossy V2X channel draws its
-        losses per slot, so with ``v2x.packet_loss`` > 0 every environment steps all slots."""
+        losses per slot, so with ``v2x.packet_loss`` > 0 every environment steps all slots.
+
+        ``reduce(params, state, (obs, next_state, reward, done, info))``, if given, maps one environment's
+        step to per-environment values without a slot axis (sums over slots, e.g. ``rollout.env_step_metrics``);
+        it is evaluated on the slots each environment was stepped on, and its values are returned as a
+        sixth output. Outputs that only ``reduce`` reads are then never assembled on all slots.
+        """
         sim = self.sim
 
         def full_one(p, k, s, a):
-            return self.step(k, s, a, p)
+            out = self.step(k, s, a, p)
+            return out if reduce is None else (out, reduce(p, s, out))
 
         if self.lossy_v2x or not 0 < sim.view_slots < sim.num_slots or keys.shape[0] < sim.view_min_envs:
-            return jax.vmap(full_one, in_axes=(0 if params_batched else None, 0, 0, 0))(params, keys, states, actions)
-        view_env, k_slots = dataclasses.replace(self, sim=sim.view), sim.view_slots
+            out = jax.vmap(full_one, in_axes=(0 if params_batched else None, 0, 0, 0))(params, keys, states, actions)
+        else:
+            view_env, k_slots = dataclasses.replace(self, sim=sim.view), sim.view_slots
 
-        def view_one(p, k, s, a):
-            out = view_env.step(k, self._state_view(s), compaction.view(a, k_slots), p)
-            return self._step_unview(p, s, out)
+            def view_one(p, k, s, a):
+                s_view = self._state_view(s)
+                out = view_env.step(k, s_view, compaction.view(a, k_slots), p)
+                return out if reduce is None else (out, reduce(p, s_view, out))
 
-        return compaction.step_batch(full_one, view_one, sim.view_slots, sim.num_lanes, sim.large_share,
-                                     states.sim.vehicles.active, params, params_batched, keys, states, actions)
+            def unview_one(p, args, out):
+                s = args[1]
+                return self._step_unview(p, s, out) if reduce is None else (self._step_unview(p, s, out[0]), out[1])
+
+            out = compaction.step_batch(full_one, view_one, unview_one, sim.view_slots, sim.num_lanes,
+                                        sim.large_share, states.sim.vehicles.active, params, params_batched, keys,
+                                        states, actions)
+        return out if reduce is None else (*out[0], out[1])
 
     def _state_view(self, state: EnvState) -> EnvState:
         """``state`` on the first ``sim.view_slots`` slots (``compaction``): every vehicle and neighbour is there."""

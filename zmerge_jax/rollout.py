@@ -53,7 +53,6 @@ def scan_steps_envs(sim: Simulator, params: SimParams, states: SimState, env_key
     The same results as ``jax.vmap`` of ``scan_steps`` (each environment draws from its own key the same
     way), with the outputs' leading axes (E, T).
     """
-    p_axis = 0 if params_batched else None
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
 
     def per_env(p, s, new, events):
@@ -63,8 +62,7 @@ def scan_steps_envs(sim: Simulator, params: SimParams, states: SimState, env_key
         return m
 
     def body(s, k):
-        new, events = sim.step_envs(k, s, params, params_batched=params_batched)
-        m = jax.vmap(per_env, in_axes=(p_axis, 0, 0, 0))(params, s, new, events)
+        new, events, m = sim.step_envs(k, s, params, params_batched=params_batched, reduce=per_env)
         v = new.vehicles
         traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
         return new, (m, traj)
@@ -159,12 +157,15 @@ def scan_env_steps_envs(env, policy, params: SimParams, carry, env_keys: jax.Arr
     outputs' leading axes (E, T)."""
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
 
+    def reduce(p, s, out):
+        _, _, reward, done, info = out
+        return env_step_metrics(env, p, s, reward, done, info)
+
     def body(c, keys):
         obs, state = c
         k_policy, k_step = jnp.swapaxes(jax.vmap(jax.random.split)(keys), 0, 1)
         action = jax.vmap(policy, in_axes=(0, 0, 0, None))(k_policy, obs, state, params)
-        obs2, state2, reward, done, info = env.step_envs(k_step, state, action, params)
-        m = jax.vmap(lambda s, r, d, i: env_step_metrics(env, params, s, r, d, i))(state, reward, done, info)
+        obs2, state2, _, _, _, m = env.step_envs(k_step, state, action, params, reduce=reduce)
         v = state2.sim.vehicles
         traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
         return (obs2, state2), (m, traj)

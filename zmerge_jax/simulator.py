@@ -235,12 +235,17 @@ class Simulator:
         return new_state, events
 
     def step_envs(self, keys: jax.Array, states: SimState, params: SimParams, control: VehicleControl | None = None,
-                  params_batched: bool = False) -> tuple[SimState, StepEvents]:
+                  params_batched: bool = False, reduce=None):
         """``step`` of a batch of environments (every leaf with a leading axis E; ``params`` too if
         ``params_batched``): the same results as ``jax.vmap(step)``, computed on compacted slot views where
-        the environments have room (``compaction``; with ``view_slots`` set and E >= ``view_min_envs``)."""
+        the environments have room (``compaction``; with ``view_slots`` set and E >= ``view_min_envs``).
+
+        ``reduce(params, state, new_state, events)``, if given, maps one environment's step to values without
+        a slot axis (sums over slots, e.g. ``metrics.step_metrics``), evaluated on the slots it was stepped on
+        and returned as a third output (``MergeEnv.step_envs``)."""
         def full_one(p, k, s, c):
-            return self.step(k, s, p, c)
+            new, events = self.step(k, s, p, c)
+            return (new, events) if reduce is None else (new, events, reduce(p, s, new, events))
 
         num_envs = states.step.shape[0]
         if not 0 < self.view_slots < self.num_slots or num_envs < self.view_min_envs:
@@ -250,9 +255,15 @@ class Simulator:
         view, k_slots = self.view, self.view_slots
 
         def view_one(p, k, s, c):
-            new, events = view.step(k, compaction.state_view(s, k_slots), p, compaction.view(c, k_slots))
-            return (compaction.state_unview(compaction.empty_after_step(s.vehicles), new),
-                    compaction.events_unview(events, self.num_slots))
+            s_view = compaction.state_view(s, k_slots)
+            new, events = view.step(k, s_view, p, compaction.view(c, k_slots))
+            return (new, events) if reduce is None else (new, events, reduce(p, s_view, new, events))
 
-        return compaction.step_batch(full_one, view_one, self.view_slots, self.num_lanes, self.large_share,
-                                     states.vehicles.active, params, params_batched, keys, states, control)
+        def unview_one(p, args, out):
+            s = args[1]
+            return (compaction.state_unview(compaction.empty_after_step(s.vehicles), out[0]),
+                    compaction.events_unview(out[1], self.num_slots), *out[2:])
+
+        return compaction.step_batch(full_one, view_one, unview_one, self.view_slots, self.num_lanes,
+                                     self.large_share, states.vehicles.active, params, params_batched, keys, states,
+                                     control)

@@ -39,9 +39,10 @@ sim:
   step_length: 0.1
   collision_min_gap_factor: 0.0   # physical overlap (SUMO --collision.mingap-factor 0)
   view_slots: 48            # batches step their emptier roads on 48-slot views (same results; 0 = off)
+  small_view_slots: 32      # ... or on 32-slot views in a step where enough roads fit them (0 = off)
   view_min_envs: 64         # ... from this many environments
   view_large_share: 0.125   # share of a batch stepped on all slots (the fullest roads)
-  block_envs: 512           # chunked rollouts step larger batches block by block (cache; 0 = all at once)
+  block_envs: 256           # chunked rollouts step larger batches block by block (cache; 0 = all at once)
 metrics:
   queue_speed: 2.0          # queue = consecutive vehicles below this speed
   stop_speed: 0.1           # a ramp vehicle below this on the acceleration lane has stopped

@@ -19,10 +19,11 @@ from conftest import DEFAULT_CONFIG
 ENVS = 16      # small batches: view_min_envs is lowered to 1 so that they are compacted
 SLOTS = 48     # slots per road (jams at 1.5x demand need more than the views)
 VIEW = 20
+SMALL = 12     # the smaller view tier
 
 
 def _config(*overrides):
-    return load_config(DEFAULT_CONFIG, [f"traffic.max_vehicles={SLOTS}", f"sim.view_slots={VIEW}",
+    return load_config(DEFAULT_CONFIG, [f"traffic.max_vehicles={SLOTS}", f"sim.view_slots={VIEW}", f"sim.small_view_slots={SMALL}",
                                         "sim.view_min_envs=1", "sim.view_large_share=0.25", *overrides])
 
 
@@ -63,12 +64,16 @@ def test_views_equal_all_slots(sim_runs):
 
 
 def test_the_rollout_used_views_and_the_fallback(sim_runs):
-    """The check above covers both branches: steps where enough roads fit (views) and jammed steps where
-    too many do not (all slots), and roads too full for a view in either."""
+    """The check above covers every branch: steps where enough roads fit the smaller views, steps where they
+    fit only the larger ones, jammed steps where too many fit neither (all slots), and roads too full for a
+    view in any."""
     sim, _, (final, metrics), _ = sim_runs
     active = np.asarray(metrics["active"])  # (E, T) vehicles on each road after each step
     n_view, _ = compaction.bucket_sizes(ENVS, sim.large_share)
     fit = (active <= VIEW - sim.num_lanes).sum(axis=0)  # an upper bound on the roads that fit
+    fit_small = (active <= SMALL - sim.num_lanes).sum(axis=0)
+    assert (fit_small >= n_view).sum() > 20     # steps that could go on the smaller views
+    assert ((fit >= n_view) & (fit_small < n_view)).sum() > 20  # ... that must take the larger ones
     assert (fit >= n_view).sum() > 50           # steps that could go on views
     assert (fit < n_view).sum() > 50            # steps that must fall back
     assert active.max() > VIEW                  # roads beyond any view

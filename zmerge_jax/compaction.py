@@ -87,18 +87,20 @@ def events_unview(part: StepEvents, num_slots: int) -> StepEvents:
     return put_back(base.replace(arrivals=part.arrivals), part)
 
 
-def step_batch(full_one, view_one, unview_one, view_slots: int, num_lanes: int, large_share: float, active,
-               params, params_batched: bool, *args):
-    """A batch of per-environment steps, ``full_one(params, *args)`` on all slots or ``view_one`` on a view.
+def step_batch(full_one, tiers, num_lanes: int, large_share: float, active, params, params_batched: bool, *args):
+    """A batch of per-environment steps, ``full_one(params, *args)`` on all slots or on views.
 
     Every leaf of ``args`` (and of ``params`` if ``params_batched``) has a leading environment axis E;
-    ``active`` (E, N) are the vehicles at the start of the step. ``view_one(params, *args)`` steps one
-    environment on its view and ``unview_one(params, args, out)`` turns its outputs into those on all slots.
+    ``active`` (E, N) are the vehicles at the start of the step. ``tiers`` lists the views to try, smallest
+    first, as ``(view_slots, view_one, unview_one)``: ``view_one(params, *args)`` steps one environment on
+    its first ``view_slots`` slots and ``unview_one(params, args, out)`` turns its outputs into those on all
+    slots.
 
-    Every environment is stepped on its view in place (the batch keeps its order); the L that do not fit
-    (``fits_view``), topped up with fitting ones, are gathered and stepped on all slots too, and each output
-    leaf takes their rows in one pass. In a step where more than L do not fit, all go on all slots. Returns
-    what ``jax.vmap(full_one)`` returns, in the batch's order.
+    The step takes the first tier that all but L = ceil(E x ``large_share``) environments fit
+    (``fits_view``); if none, all go on all slots. On a tier every environment is stepped on its view in
+    place (the batch keeps its order); the L that do not fit, topped up with fitting ones, are gathered and
+    stepped on all slots too, and each output leaf takes their rows in one pass. Returns what
+    ``jax.vmap(full_one)`` returns, in the batch's order.
     """
     p_axis = 0 if params_batched else None
 
@@ -107,34 +109,42 @@ def step_batch(full_one, view_one, unview_one, view_slots: int, num_lanes: int, 
             return jax.vmap(fn, in_axes=(p_axis,) + (0,) * len(a))(p, *a)
         return run
 
-    full, on_view = batch(full_one), batch(view_one)
-    fits = jax.vmap(lambda a: fits_view(a, view_slots, num_lanes))(active)
-    num_envs = fits.shape[0]
-    n_view, _ = bucket_sizes(num_envs, large_share)
-    if n_view == 0:
+    full = batch(full_one)
+    n_view, _ = bucket_sizes(active.shape[0], large_share)
+    if n_view == 0 or not tiers:
         return full(params, *args)
-    enough = jnp.sum(fits) >= n_view
 
-    # The views' outputs leave a ``cond`` of their own, so they are stored once on the view's slots: XLA's
-    # CPU backend would otherwise fuse the step into the assembly on all slots below and recompute it there
-    # for every output leaf (an optimization barrier does not stop that; it is removed before fusion).
-    def skip(p, *a):
-        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(on_view, p, *a))
-    out_view = jax.lax.cond(enough, on_view, skip, params, *args)
+    def on_tier(i, p, *a):
+        if i == len(tiers):
+            return full(p, *a)
+        view_slots, view_one, unview_one = tiers[i]
+        on_view = batch(view_one)
+        fits = jax.vmap(lambda act: fits_view(act, view_slots, num_lanes))(active)
+        enough = jnp.sum(fits) >= n_view
 
-    def split(p, out_view, *a):
-        order = jnp.argsort(~fits, stable=True)   # the environments that fit first; the last L go on all slots
-        rank = jnp.argsort(order) - n_view        # each environment's row among those L (negative: none)
-        on_all = rank >= 0
-        row = jnp.maximum(rank, 0)
+        # The views' outputs leave a ``cond`` of their own, so they are stored once on the view's slots:
+        # XLA's CPU backend would otherwise fuse the step into the assembly on all slots below and recompute
+        # it there for every output leaf (an optimization barrier does not stop that; it is removed before
+        # fusion).
+        def skip(p, *a):
+            return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(on_view, p, *a))
+        out_view = jax.lax.cond(enough, on_view, skip, p, *a)
 
-        def part(tree):
-            return jax.tree.map(lambda x: x[order[n_view:]], tree)
-        out_full = full(part(p) if params_batched else p, *part(a))
-        unviewed = jax.vmap(unview_one, in_axes=(p_axis, 0, 0))(p, a, out_view)
+        def assemble(p, out_view, *a):
+            order = jnp.argsort(~fits, stable=True)  # the environments that fit first; the last L go on all slots
+            rank = jnp.argsort(order) - n_view       # each environment's row among those L (negative: none)
+            on_all = rank >= 0
+            row = jnp.maximum(rank, 0)
 
-        def select(v, f):
-            return jnp.where(on_all.reshape((num_envs,) + (1,) * (v.ndim - 1)), f[row], v)
-        return jax.tree.map(select, unviewed, out_full)
+            def part(tree):
+                return jax.tree.map(lambda x: x[order[n_view:]], tree)
+            out_full = full(part(p) if params_batched else p, *part(a))
+            unviewed = jax.vmap(unview_one, in_axes=(p_axis, 0, 0))(p, a, out_view)
 
-    return jax.lax.cond(enough, split, lambda p, _, *a: full(p, *a), params, out_view, *args)
+            def select(v, f):
+                return jnp.where(on_all.reshape(on_all.shape + (1,) * (v.ndim - 1)), f[row], v)
+            return jax.tree.map(select, unviewed, out_full)
+
+        return jax.lax.cond(enough, assemble, lambda p, _, *a: on_tier(i + 1, p, *a), p, out_view, *a)
+
+    return on_tier(0, params, *args)

@@ -109,9 +109,11 @@ class SimConfig:
     collision_min_gap_factor: float = _f(0.0, 0.0, 1.0, doc="collision when gap < factor x minGap (0 = physical overlap)")
     view_slots: int = _f(48, 0, 4096, doc="slots of the compacted views that batches of environments are stepped "
                          "on where they have room (0 or >= traffic.max_vehicles: off; same results, docs/model.md)")
+    small_view_slots: int = _f(32, 0, 4096, doc="a smaller view tried first: a step where enough roads fit it "
+                               "steps on it (0: off; must be below sim.view_slots)")
     view_min_envs: int = _f(64, 1, 2**31 - 1, doc="batches of fewer environments step all slots")
     view_large_share: float = _f(0.125, 0.0, 1.0, lo_open=True, doc="share of a batch stepped on all slots")
-    block_envs: int = _f(512, 0, 2**31 - 1, doc="chunked rollouts run larger batches (per device) block by block "
+    block_envs: int = _f(256, 0, 2**31 - 1, doc="chunked rollouts run larger batches (per device) block by block "
                          "of this many environments, for the cache (0 = all at once; same results)")
 
 
@@ -384,6 +386,10 @@ class Config:
         if views and views <= self.road.num_lanes:
             raise ConfigError(f"sim.view_slots ({views}) must be 0 (off) or more than the {self.road.num_lanes} "
                               "lanes (a view keeps a free slot per lane); from traffic.max_vehicles up it is off")
+        small = self.sim.small_view_slots
+        if small and views and not self.road.num_lanes < small < views:
+            raise ConfigError(f"sim.small_view_slots ({small}) must be 0 (off) or more than the {self.road.num_lanes} "
+                              f"lanes and less than sim.view_slots ({views})")
         if t.eval_seed == self.seed:
             raise ConfigError(f"train.eval_seed must differ from seed ({self.seed}): evaluation roads are never "
                               "used in training")

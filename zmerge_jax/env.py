@@ -185,28 +185,28 @@ class MergeEnv:
             out = self.step(k, s, a, p)
             return out if reduce is None else (out, reduce(p, s, out))
 
-        if self.lossy_v2x or not 0 < sim.view_slots < sim.num_slots or keys.shape[0] < sim.view_min_envs:
+        if self.lossy_v2x or not sim.view_tiers or keys.shape[0] < sim.view_min_envs:
             out = jax.vmap(full_one, in_axes=(0 if params_batched else None, 0, 0, 0))(params, keys, states, actions)
         else:
-            view_env, k_slots = dataclasses.replace(self, sim=sim.view), sim.view_slots
+            def tier(k_slots):
+                view_env = dataclasses.replace(self, sim=sim.view_of(k_slots))
 
-            def view_one(p, k, s, a):
-                s_view = self._state_view(s)
-                out = view_env.step(k, s_view, compaction.view(a, k_slots), p)
-                return out if reduce is None else (out, reduce(p, s_view, out))
+                def view_one(p, k, s, a):
+                    s_view = self._state_view(s, k_slots)
+                    out = view_env.step(k, s_view, compaction.view(a, k_slots), p)
+                    return out if reduce is None else (out, reduce(p, s_view, out))
+                return k_slots, view_one, unview_one
 
             def unview_one(p, args, out):
                 s = args[1]
                 return self._step_unview(p, s, out) if reduce is None else (self._step_unview(p, s, out[0]), out[1])
 
-            out = compaction.step_batch(full_one, view_one, unview_one, sim.view_slots, sim.num_lanes,
-                                        sim.large_share, states.sim.vehicles.active, params, params_batched, keys,
-                                        states, actions)
+            out = compaction.step_batch(full_one, [tier(k) for k in sim.view_tiers], sim.num_lanes, sim.large_share,
+                                        states.sim.vehicles.active, params, params_batched, keys, states, actions)
         return out if reduce is None else (*out[0], out[1])
 
-    def _state_view(self, state: EnvState) -> EnvState:
-        """``state`` on the first ``sim.view_slots`` slots (``compaction``): every vehicle and neighbour is there."""
-        k = self.sim.view_slots
+    def _state_view(self, state: EnvState, k: int) -> EnvState:
+        """``state`` on its first ``k`` slots (``compaction``): every vehicle and neighbour is there."""
         return state.replace(sim=compaction.state_view(state.sim, k),
                              channel=state.channel.replace(received=state.channel.received[:k]),
                              agents=state.agents[:k], neighbours=compaction.view(state.neighbours, k))

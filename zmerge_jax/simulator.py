@@ -33,6 +33,7 @@ class Simulator:
     num_lanes: int = 3
     key_slots: int = 0      # slots the packed keys are laid out for (0: num_slots); a view keeps its road's
     view_slots: int = 0     # ``step_envs``: slots of a compacted view (0: off; ``compaction``)
+    small_view_slots: int = 0  # a smaller view, tried first (0: off)
     view_min_envs: int = 64
     large_share: float = 0.125
     block_envs: int = 0     # ``ChunkedRollout``: environments per block of a chunk (0: all at once)
@@ -41,6 +42,7 @@ class Simulator:
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
         c = cfg.sim
         sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes, view_slots=c.view_slots,
+                  small_view_slots=c.small_view_slots,
                   view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs)
         if cfg.road.length + 50.0 > sim.layout.max_x:
             raise ValueError(f"road.length {cfg.road.length} too long for the packed keys (max {sim.layout.max_x:.0f} m)")
@@ -51,9 +53,15 @@ class Simulator:
         return KeyLayout.make(self.key_slots or self.num_slots, self.num_lanes)
 
     @property
-    def view(self) -> "Simulator":
-        """The simulator of a compacted view: ``view_slots`` slots, this road's key layout."""
-        return Simulator(num_slots=self.view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots)
+    def view_tiers(self) -> tuple[int, ...]:
+        """The view sizes that ``step_envs`` tries, smallest first (empty: views off)."""
+        if not 0 < self.view_slots < self.num_slots:
+            return ()
+        return tuple(k for k in (self.small_view_slots, self.view_slots) if k)
+
+    def view_of(self, view_slots: int) -> "Simulator":
+        """The simulator of a compacted view of ``view_slots`` slots, with this road's key layout."""
+        return Simulator(num_slots=view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots)
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: SimParams) -> SimState:
@@ -248,22 +256,24 @@ class Simulator:
             return (new, events) if reduce is None else (new, events, reduce(p, s, new, events))
 
         num_envs = states.step.shape[0]
-        if not 0 < self.view_slots < self.num_slots or num_envs < self.view_min_envs:
+        if not self.view_tiers or num_envs < self.view_min_envs:
             p_axis = 0 if params_batched else None
             return jax.vmap(full_one, in_axes=(p_axis, 0, 0, None if control is None else 0))(params, keys, states,
                                                                                                control)
-        view, k_slots = self.view, self.view_slots
 
-        def view_one(p, k, s, c):
-            s_view = compaction.state_view(s, k_slots)
-            new, events = view.step(k, s_view, p, compaction.view(c, k_slots))
-            return (new, events) if reduce is None else (new, events, reduce(p, s_view, new, events))
+        def tier(k_slots):
+            view = self.view_of(k_slots)
+
+            def view_one(p, k, s, c):
+                s_view = compaction.state_view(s, k_slots)
+                new, events = view.step(k, s_view, p, compaction.view(c, k_slots))
+                return (new, events) if reduce is None else (new, events, reduce(p, s_view, new, events))
+            return k_slots, view_one, unview_one
 
         def unview_one(p, args, out):
             s = args[1]
             return (compaction.state_unview(compaction.empty_after_step(s.vehicles), out[0]),
                     compaction.events_unview(out[1], self.num_slots), *out[2:])
 
-        return compaction.step_batch(full_one, view_one, unview_one, self.view_slots, self.num_lanes,
-                                     self.large_share, states.vehicles.active, params, params_batched, keys, states,
-                                     control)
+        return compaction.step_batch(full_one, [tier(k) for k in self.view_tiers], self.num_lanes, self.large_share,
+                                     states.vehicles.active, params, params_batched, keys, states, control)

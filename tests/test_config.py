@@ -49,6 +49,8 @@ def test_round_trip():
     ("agent.shield=1", "agent.shield must be true or false"),
     ("reward.collision_penalty=-1", "reward.collision_penalty = -1.0 is out of range"),
     ("sim.view_slots=3", "sim.view_slots (3) must be 0 (off) or more than the 3 lanes"),
+    ("sim.small_view_slots=60", "sim.small_view_slots (60) must be 0 (off) or more than the 3 lanes and less than "
+                                "sim.view_slots (48)"),
     ("sim.view_large_share=0", "sim.view_large_share = 0.0 is out of range: allowed (0, 1]"),
 ])
 def test_bad_values_name_the_key_and_the_allowed_range(override, message):

@@ -51,7 +51,8 @@ def scan_steps_envs(sim: Simulator, params: SimParams, states: SimState, env_key
     ``params_batched``, ``params``), stepped together by ``Simulator.step_envs``.
 
     The same results as ``jax.vmap`` of ``scan_steps`` (each environment draws from its own key the same
-    way), with the outputs' leading axes (E, T).
+    way), with the outputs' leading axes (E, T). The metrics (and ``extra``, which must reduce over the
+    slots) are evaluated on the slots each environment was stepped on (``Simulator.step_envs(reduce=...)``).
     """
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
 

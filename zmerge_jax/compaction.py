@@ -4,23 +4,24 @@ A road holds up to ``num_slots`` vehicles (128, enough for a jammed segment), bu
 most environments carry about 20 to 45 and a few jam up to about 75 (BENCHMARKS.md). Every pass of the
 step runs over all slots, so most of the work is on empty ones. New vehicles take the lowest free slots,
 so the vehicles of a road that is not jammed sit in its first slots. ``step_batch`` steps a batch of E
-environments in two buckets:
+environments on *views*, their first slots, in tiers of view sizes (32, then 48 by default):
 
-- the E - L environments whose vehicles all sit in the first ``view_slots`` slots with room for one
-  insertion per lane there (at most ``view_slots - num_lanes`` vehicles) on a *view*: those first slots;
-- the other L = ceil(E x ``large_share``) on all slots;
+- an environment fits a view of ``view_slots`` when all its vehicles sit in those first slots with room
+  for one insertion per lane there (at most ``view_slots - num_lanes`` vehicles);
+- a step takes the smallest tier that all but L = ceil(E x ``large_share``) environments fit; all E are
+  stepped on that view in place, and the L that do not fit (topped up with fitting ones) on all slots too;
 
-and falls back to all slots for the whole batch in a step where more than L environments do not fit a
-view. A view keeps every rule of the full step: it holds every vehicle, slot numbers are the same (ties
-broken by slot are broken the same way), the packed keys keep the full road's bit layout
+and falls back to all slots for the whole batch in a step where more than L environments fit no tier.
+A view keeps every rule of the full step: it holds every vehicle, slot numbers are the same (ties broken
+by slot are broken the same way), the packed keys keep the full road's bit layout
 (``Simulator.key_slots``, so positions quantise the same), and it holds the lowest free slots, so
 insertion (at most one vehicle per lane per step, into the lowest free slots) fills the same slots. The
 slots past a view are empty throughout the step; they get what the full step leaves in an empty slot
 (zero speed, acceleration and lane-change desires; no events). Randomness is drawn per environment
-(arrivals and vehicle types per lane), so an environment's draws do not depend on its bucket.
+(arrivals and vehicle types per lane), so an environment's draws do not depend on its tier.
 ``tests/test_compaction.py`` checks the results against stepping all slots.
 
-The buckets are chosen per step from the state, so a batch is one ``lax.cond`` (all branches compiled,
+The tier is chosen per step from the state, so a batch is a chain of ``lax.cond`` (all branches compiled,
 one runs). This is why it works on a batch rather than under ``vmap``: under ``vmap`` of a per-environment
 step the condition would be batched and XLA would run every branch.
 """

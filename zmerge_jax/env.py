@@ -185,24 +185,22 @@ class MergeEnv:
             out = self.step(k, s, a, p)
             return out if reduce is None else (out, reduce(p, s, out))
 
-        if self.lossy_v2x or not sim.view_tiers or keys.shape[0] < sim.view_min_envs:
-            out = jax.vmap(full_one, in_axes=(0 if params_batched else None, 0, 0, 0))(params, keys, states, actions)
-        else:
-            def tier(k_slots):
-                view_env = dataclasses.replace(self, sim=sim.view_of(k_slots))
+        def unview_one(p, args, out):
+            s = args[1]
+            return self._step_unview(p, s, out) if reduce is None else (self._step_unview(p, s, out[0]), out[1])
 
-                def view_one(p, k, s, a):
-                    s_view = self._state_view(s, k_slots)
-                    out = view_env.step(k, s_view, compaction.view(a, k_slots), p)
-                    return out if reduce is None else (out, reduce(p, s_view, out))
-                return k_slots, view_one, unview_one
+        def tier(k_slots):
+            view_env = dataclasses.replace(self, sim=sim.view_of(k_slots))
 
-            def unview_one(p, args, out):
-                s = args[1]
-                return self._step_unview(p, s, out) if reduce is None else (self._step_unview(p, s, out[0]), out[1])
+            def view_one(p, k, s, a):
+                s_view = self._state_view(s, k_slots)
+                out = view_env.step(k, s_view, compaction.view(a, k_slots), p)
+                return out if reduce is None else (out, reduce(p, s_view, out))
+            return k_slots, view_one, unview_one
 
-            out = compaction.step_batch(full_one, [tier(k) for k in sim.view_tiers], sim.num_lanes, sim.large_share,
-                                        states.sim.vehicles.active, params, params_batched, keys, states, actions)
+        tiers = [] if self.lossy_v2x else [tier(k) for k in sim.tiers_for(keys.shape[0])]
+        out = compaction.step_batch(full_one, tiers, sim.num_lanes, sim.large_share, states.sim.vehicles.active,
+                                    params, params_batched, keys, states, actions)
         return out if reduce is None else (*out[0], out[1])
 
     def _state_view(self, state: EnvState, k: int) -> EnvState:

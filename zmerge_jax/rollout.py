@@ -132,6 +132,15 @@ def env_step_metrics(env, params: SimParams, state, reward, done, info) -> dict:
     return m
 
 
+def env_step_reduce(env):
+    """``env_step_metrics`` as ``MergeEnv.step_envs``'s ``reduce``: summed on the slots each environment was
+    stepped on."""
+    def reduce(p, s, out):
+        _, _, reward, done, info = out
+        return env_step_metrics(env, p, s, reward, done, info)
+    return reduce
+
+
 def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_steps: int, record: bool = False):
     """``num_steps`` steps of one multi-agent environment driven by ``policy``.
 
@@ -157,10 +166,7 @@ def scan_env_steps_envs(env, policy, params: SimParams, carry, env_keys: jax.Arr
     together by ``MergeEnv.step_envs``: the same results as ``jax.vmap`` of ``scan_env_steps``, with the
     outputs' leading axes (E, T)."""
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
-
-    def reduce(p, s, out):
-        _, _, reward, done, info = out
-        return env_step_metrics(env, p, s, reward, done, info)
+    reduce = env_step_reduce(env)
 
     def body(c, keys):
         obs, state = c

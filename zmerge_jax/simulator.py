@@ -59,6 +59,11 @@ class Simulator:
             return ()
         return tuple(k for k in (self.small_view_slots, self.view_slots) if k)
 
+    def tiers_for(self, num_envs: int) -> tuple[int, ...]:
+        """The view sizes ``step_envs`` tries on a batch of ``num_envs`` (none below ``view_min_envs``: the views
+        would compile the step again for little gain)."""
+        return self.view_tiers if num_envs >= self.view_min_envs else ()
+
     def view_of(self, view_slots: int) -> "Simulator":
         """The simulator of a compacted view of ``view_slots`` slots, with this road's key layout."""
         return Simulator(num_slots=view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots)
@@ -255,11 +260,10 @@ class Simulator:
             new, events = self.step(k, s, p, c)
             return (new, events) if reduce is None else (new, events, reduce(p, s, new, events))
 
-        num_envs = states.step.shape[0]
-        if not self.view_tiers or num_envs < self.view_min_envs:
-            p_axis = 0 if params_batched else None
-            return jax.vmap(full_one, in_axes=(p_axis, 0, 0, None if control is None else 0))(params, keys, states,
-                                                                                               control)
+        def unview_one(p, args, out):
+            s = args[1]
+            return (compaction.state_unview(compaction.empty_after_step(s.vehicles), out[0]),
+                    compaction.events_unview(out[1], self.num_slots), *out[2:])
 
         def tier(k_slots):
             view = self.view_of(k_slots)
@@ -270,10 +274,6 @@ class Simulator:
                 return (new, events) if reduce is None else (new, events, reduce(p, s_view, new, events))
             return k_slots, view_one, unview_one
 
-        def unview_one(p, args, out):
-            s = args[1]
-            return (compaction.state_unview(compaction.empty_after_step(s.vehicles), out[0]),
-                    compaction.events_unview(out[1], self.num_slots), *out[2:])
-
-        return compaction.step_batch(full_one, [tier(k) for k in self.view_tiers], self.num_lanes, self.large_share,
-                                     states.vehicles.active, params, params_batched, keys, states, control)
+        tiers = [tier(k) for k in self.tiers_for(states.step.shape[0])]
+        return compaction.step_batch(full_one, tiers, self.num_lanes, self.large_share, states.vehicles.active, params,
+                                     params_batched, keys, states, control)

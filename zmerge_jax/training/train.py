@@ -28,7 +28,7 @@ from flax import struct
 from zmerge_jax.config import Config
 from zmerge_jax.env import EnvState, MergeEnv
 from zmerge_jax.methods import KEEP
-from zmerge_jax.rollout import env_sharding, env_step_metrics, per_device, policy_rollout
+from zmerge_jax.rollout import env_sharding, env_step_reduce, per_device, policy_rollout
 from zmerge_jax.training.buffer import ReplayBuffer, Transition, buffer_add, buffer_init, buffer_sample
 from zmerge_jax.training.networks import NUM_PARAMS, make_action
 from zmerge_jax.training.pdqn import PDQN, Learner
@@ -146,15 +146,11 @@ class Trainer:
         """One step of all environments with ``agent_fn`` acting for the packed agents."""
         action, packed = act_packed(agent_fn, obs, env_state.agents, capacity, self.env.limits)
         keys = jax.random.split(key, obs.shape[0])
-        p_axis = 0 if params_batched else None
 
         def step_envs(keys, env_state, action, params):
             """Every environment's step and metrics (per device's share of them, under sharding)."""
-            obs2, env_state2, reward, done, info = self.env.step_envs(keys, env_state, action, params,
-                                                                      params_batched=params_batched)
-            metrics = jax.vmap(lambda p, s, r, d, i: env_step_metrics(self.env, p, s, r, d, i),
-                               in_axes=(p_axis, 0, 0, 0, 0))(params, env_state, reward, done, info)
-            return obs2, env_state2, reward, done, info, metrics
+            return self.env.step_envs(keys, env_state, action, params, params_batched=params_batched,
+                                      reduce=env_step_reduce(self.env))
 
         obs2, env_state2, reward, done, info, metrics = per_device(
             step_envs, self.sharding, replicated=() if params_batched else (3,))(keys, env_state, action, params)

@@ -32,7 +32,7 @@ from sim_throughput import machine, time_call  # noqa: E402
 from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.methods import NUM_ACTIONS  # noqa: E402
 from zmerge_jax.training.buffer import buffer_sample  # noqa: E402
-from zmerge_jax.training.networks import NUM_PARAMS  # noqa: E402
+from zmerge_jax.networks import NUM_PARAMS  # noqa: E402
 from zmerge_jax.training.train import Trainer  # noqa: E402
 from zmerge_jax.v2x import OBS_DIM  # noqa: E402
 

@@ -6,4 +6,8 @@
   same observation, profiler, decoding and reward functions; ``pettingzoo_env``: a PettingZoo face.
 - ``evaluate`` / ``cli``: ``zmerge sumo-eval``, seeds in parallel processes.
 - ``parity``: the sim-to-sim probes (scripted platoon, HV traffic).
+- ``sweeps`` (SUMO over demand levels), ``traces`` (their files read back), ``tables`` (SUMO beside the
+  fast simulator), ``calibrate`` (``zmerge calibrate``): the sim-to-sim study's SUMO side.
+
+The twin imports zmerge_jax's core only, never its trainer (docs/architecture.md).
 """

@@ -132,11 +132,11 @@ def main(args) -> int:
 
 
 def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``calibrate`` (``sumo_validate.sim2sim.calibrate``) to ``zmerge``'s subcommands."""
-    from sumo_validate import sim2sim
+    """Add ``calibrate`` (``sumo_validate.calibrate.calibrate``) to ``zmerge``'s subcommands."""
+    from sumo_validate import calibrate
 
     p = subparsers.add_parser("calibrate", help="fit the fast simulator's lane-change model to SUMO",
-                              description=sim2sim.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=calibrate.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default=DEFAULT_CONFIG, help="YAML config (its calibrate section; default: %(default)s)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. calibrate.iterations=2 (repeatable)")
@@ -155,7 +155,7 @@ def add_calibrate_parser(subparsers) -> argparse.ArgumentParser:
 def calibrate_main(args) -> int:
     from zmerge_jax.config import ConfigError
 
-    from sumo_validate import sim2sim
+    from sumo_validate.calibrate import calibrate
     from sumo_validate.evaluate import EvalError
     from sumo_validate.network import NetworkError
     from sumo_validate.settings import SettingsError, SumoNotAvailable, SumoSettings, import_sumo
@@ -163,7 +163,7 @@ def calibrate_main(args) -> int:
     try:
         import_sumo()
         settings = SumoSettings(cache_dir=args.cache_dir) if args.cache_dir else SumoSettings()
-        report = sim2sim.calibrate(args.config, tuple(args.overrides), args.out, args.workers or os.cpu_count() or 1,
+        report = calibrate(args.config, tuple(args.overrides), args.out, args.workers or os.cpu_count() or 1,
                                    args.write_config, settings, show_progress=not (args.no_progress or args.json))
     except (ConfigError, EvalError, NetworkError, SettingsError, SumoNotAvailable) as err:
         print(f"zmerge calibrate: {err}", file=sys.stderr)

@@ -24,7 +24,7 @@ Each step:
    ``Simulator.step`` (a ramp vehicle fails when it first stops on the acceleration lane or is removed
    by a collision before or in its merge step; it succeeds when it reaches lane 1 without having stopped).
 4. ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
-   ``metrics.step_metrics`` (the same metric definitions) run on the snapshot.
+   ``rollout.env_step_metrics`` (the same per-step metrics, agents' figures included) run on the snapshot.
 
 There is no truncation: an evaluation is one run of the scenario's duration. libsumo holds one SUMO per
 process; one ``SumoMergeEnv`` at a time in a process.
@@ -37,11 +37,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from zmerge_jax.accounting import ramp_events, stops
 from zmerge_jax.actions import HybridAction
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.env import EnvState, MergeEnv
-from zmerge_jax.metrics import step_metrics
+from zmerge_jax.rollout import env_step_metrics
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents
 
 from sumo_validate.network import AV_TYPE, Scenario, build_scenario
@@ -96,9 +97,10 @@ class SumoMergeEnv:
                             backlog=backlog, step=step, next_id=next_id,
                             counters=Counters(**{k: jnp.asarray(v, jnp.int32) for k, v in counters.items()}))
 
-    def _after_step(self, key, params: SimParams, state: EnvState, new_sim: SimState, events: StepEvents):
+    def _after_step(self, key, params: SimParams, state: EnvState, new_sim: SimState, events: StepEvents, invalid):
         obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
-        return obs, next_state, reward, done, terms, step_metrics(params, state.sim, new_sim, events, self.num_lanes)
+        info = dict(reward_terms=terms, invalid_actions=invalid, agents=state.agents, events=events, sim_state=new_sim)
+        return obs, next_state, reward, done, info, env_step_metrics(self.env, params, state, reward, done, info)
 
     def _sim_state(self) -> SimState:
         return self._build(self.params, self._arrays, self._backlog, np.int32(self._step), np.int32(self._next_id),
@@ -152,8 +154,8 @@ class SumoMergeEnv:
         """One SUMO step under ``action``; returns ``(obs, state, reward, done, info)`` like ``MergeEnv.step``.
 
         ``info``: ``reward_terms``, ``invalid_actions``, ``checked_kind``, ``agents``, ``events``,
-        ``sim_state`` (the snapshot after the step), ``metrics`` (``step_metrics``), ``vehicle_ids`` (slot ->
-        SUMO id before the step).
+        ``sim_state`` (the snapshot after the step), ``metrics`` (``rollout.env_step_metrics``: the fast
+        simulator's per-step row, agents' figures included), ``vehicle_ids`` (slot -> SUMO id before the step).
         """
         if not self._running:
             raise TwinError("call reset() before step()")
@@ -164,9 +166,8 @@ class SumoMergeEnv:
         self.libsumo.simulationStep()
         events = self._read()
         new_sim = self._sim_state()
-        obs, self.state, reward, done, terms, metrics = self._after(key, self.params, state, new_sim, events)
-        info = dict(reward_terms=terms, invalid_actions=invalid, checked_kind=jnp.where(state.agents, kind, -1),
-                    agents=state.agents, events=events, sim_state=new_sim, metrics=metrics, vehicle_ids=ids_before)
+        obs, self.state, reward, done, info, metrics = self._after(key, self.params, state, new_sim, events, invalid)
+        info.update(checked_kind=jnp.where(state.agents, kind, -1), metrics=metrics, vehicle_ids=ids_before)
         return obs, self.state, reward, done, info
 
     def _apply(self, agents, control, min_gap) -> None:
@@ -256,16 +257,12 @@ class SumoMergeEnv:
         a["accel"] = np.where(stayed, (a["v"] - prev_v) / self.dt, 0.0).astype(np.float32)
         lane_change = np.where(stayed, np.clip(a["lane"] - prev_lane, -1, 1), 0).astype(np.int32)
         a["lane_changes"] += lane_change != 0
-        merged = stayed & (prev_lane == 0) & (a["lane"] == 1)
-        # Simulator.step's accounting; movement comes before lane changes, so "on the acceleration lane after
-        # moving" is the lane before the step.
-        was_stopped = a["stopped"].copy()
-        on_accel = stayed & (prev_lane == 0) & (a["x"] >= road.merge_start)
-        a["stopped"] = was_stopped | (on_accel & (a["v"] < m.stop_speed))
-        newly_stopped = a["stopped"] & ~was_stopped
-        merge_success = merged & ~a["stopped"]
-        ramp_pending = a["from_ramp"] & (prev_lane == 0)
-        ramp_failed = newly_stopped | (collided & ramp_pending & ~was_stopped)
+        # Simulator.step's accounting (zmerge_jax.accounting); movement comes before lane changes, so "on the
+        # acceleration lane after moving" is the lane before the step; SUMO removes colliding vehicles at once.
+        a["stopped"], newly_stopped = stops(road.merge_start, m.stop_speed, stayed, prev_lane, a["x"], a["v"],
+                                            a["stopped"])
+        merged, merge_success, ramp_failed = ramp_events(a["from_ramp"], prev_lane, a["lane"], stayed, a["stopped"],
+                                                         newly_stopped, collided, np.zeros(n, bool))
 
         arrivals = self._count_per_lane(ts.simulation.getLoadedIDList())
         self._backlog = self._count_per_lane(ts.simulation.getPendingVehicles())

@@ -2,17 +2,18 @@
 
 ``run_seed`` drives one ``SumoMergeEnv`` for the scenario's duration with a policy
 ``policy(key, obs, state, params) -> HybridAction`` (the reference policies of
-``zmerge_jax.agents.reference`` or a checkpoint's, through ``zmerge_jax.training.checkpoint.load_policy``)
-and returns the summary of ``zmerge_jax.metrics.summarize`` plus rewards, the profiler's replacements and
+``zmerge_jax.agents.reference`` or a checkpoint's, through ``zmerge_jax.policy.load_policy``)
+and returns the summary of ``zmerge_jax.metrics.summarize`` and ``summarize_agents`` (rewards, the
+profiler's replacements) on the fast simulator's per-step rows (``rollout.env_step_metrics``), plus
 latencies: *decision* = the policy's forward pass for all agents of the step (jitted, until its result is
 ready), *closed-loop step* = everything of one step (policy, profiler and decoding, libsumo control,
 ``simulationStep``, reading SUMO back, reward, observation and metrics). The first step is left out of
 the latencies (it compiles).
 
-With ``EvalSpec.trace`` a run also records where ramp vehicles merge (``zmerge_jax.calibration.merge_stats``
+With ``EvalSpec.trace`` a run also records where ramp vehicles merge (``zmerge_jax.metrics.merge_stats``
 per step: ``merge_bin_<i>`` and ``merge_x_sum`` columns, ``merge_x_mean_m`` and ``merge_share`` in the
 summary) and every vehicle's trajectory (``seed_<n>_trajectory.npz``: x, v, lane, active per step and slot),
-for the sim-to-sim comparison (``sumo_validate.sim2sim``).
+for the sim-to-sim comparison (``sumo_validate.sweeps``).
 
 ``run_seeds`` runs seeds in separate processes (``spawn``; libsumo is one SUMO per process), at most
 ``workers`` at a time, or as Ray tasks (``backend="ray"``). Each finished seed writes
@@ -45,7 +46,7 @@ WORKER_NAME = "sumo-eval-seed-"  # + seed: the name of a seed's process
 
 
 class EvalError(RuntimeError):
-    """An evaluation that cannot start (bad checkpoint, missing trainer, bad arguments)."""
+    """An evaluation that cannot start (bad checkpoint, bad arguments)."""
 
 
 @dataclass(frozen=True)
@@ -62,16 +63,12 @@ class EvalSpec:
 
 
 def load_checkpoint_policy(path: str, capacity: int | None = None):
-    """``(Config, policy)`` from ``zmerge_jax.training.checkpoint.load_policy``, with clear errors.
+    """``(Config, policy)`` from ``zmerge_jax.policy.load_policy``, with clear errors.
 
     ``capacity``: the number of vehicle slots the policy will see when it differs from the checkpoint's.
     """
-    needs = "--checkpoint needs zmerge_jax.training.checkpoint.load_policy (the trainer)"
-    instead = "score a reference policy with --policy instead"
-    try:
-        from zmerge_jax.training.checkpoint import CheckpointError, load_policy
-    except ImportError as err:
-        raise EvalError(f"{needs}, which this installation does not have ({err}); {instead}") from None
+    from zmerge_jax.policy import CheckpointError, load_policy
+
     p = Path(path)
     if not p.exists():
         raise EvalError(f"checkpoint not found: {p}")
@@ -79,8 +76,6 @@ def load_checkpoint_policy(path: str, capacity: int | None = None):
         return load_policy(p) if capacity is None else load_policy(p, capacity=capacity)
     except CheckpointError as err:
         raise EvalError(f"cannot use checkpoint {p}: {err}") from None
-    except ImportError as err:
-        raise EvalError(f"{needs}, which could not import what it needs ({err}); {instead}") from None
     except OSError as err:
         raise EvalError(f"cannot read checkpoint {p}: {err}") from None
 
@@ -116,8 +111,7 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
     """
     import jax
 
-    from zmerge_jax.calibration import merge_stats, traffic_summary
-    from zmerge_jax.metrics import summarize
+    from zmerge_jax.metrics import merge_stats, summarize, summarize_agents, traffic_summary
     from zmerge_jax.rollout import Trajectory
     from sumo_validate.env import SumoMergeEnv
 
@@ -136,10 +130,7 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
             action = jax.block_until_ready(decide(key_policy, obs, state, params))
             t1 = time.perf_counter()
             obs, state, reward, done, info = twin.step(key_step, action)
-            row = dict(info["metrics"], reward_sum=reward.sum(), agent_steps=info["agents"].sum(),
-                       agent_dones=done.sum(), invalid_actions=sum(info["invalid_actions"].values()),
-                       **{f"reward_{k}": v.sum() for k, v in info["reward_terms"].items()})
-            rows.append({k: float(v) for k, v in jax.device_get(row).items()})
+            rows.append({k: float(v) for k, v in jax.device_get(info["metrics"]).items()})
             t2 = time.perf_counter()
             if spec.trace:
                 merges.append(jax.device_get(merge_fn(params, info["sim_state"], info["events"])))
@@ -160,13 +151,9 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
         summary = traffic_summary(series, 1, len(rows), cfg.sim.step_length)
     else:
         summary = summarize(series, 1, len(rows), cfg.sim.step_length)
-    agent_steps = float(series["agent_steps"].sum())
-    summary.update(
-        seed=seed, method=cfg.env.method, penetration_rate=cfg.traffic.penetration_rate, teleports=teleports,
-        agent_steps=agent_steps,
-        reward_per_agent_step=float(series["reward_sum"].sum()) / max(agent_steps, 1.0),
-        invalid_action_share_pct=100.0 * float(series["invalid_actions"].sum()) / max(agent_steps, 1.0),
-        wall_s=time.perf_counter() - t_start)
+    summary.update(summarize_agents(series))
+    summary.update(seed=seed, method=cfg.env.method, penetration_rate=cfg.traffic.penetration_rate,
+                   teleports=teleports, wall_s=time.perf_counter() - t_start)
     for name in ("decision_ms", "step_ms"):
         timed = series[name][1:] if len(rows) > 1 else series[name]  # step 0 compiles
         for q in LATENCY_QUANTILES:
@@ -218,6 +205,12 @@ def aggregate(summaries: list) -> dict:
         out[key] = dict(mean=float(finite.mean()) if finite.size else math.nan,
                         std=float(finite.std(ddof=1)) if finite.size > 1 else 0.0, n=int(finite.size))
     return out
+
+
+def mean_and_std(results: dict) -> dict:
+    """``{"mean": {figure: mean}, "std": {figure: std}}`` over the finished seeds of ``run_seeds``' results."""
+    agg = results["aggregate"]
+    return dict(mean={k: v["mean"] for k, v in agg.items()}, std={k: v["std"] for k, v in agg.items()})
 
 
 def write_results(out: Path, spec: EvalSpec, seeds: list, summaries: dict, failures: dict) -> dict:

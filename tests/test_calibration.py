@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from zmerge_jax.calibration import (FastRunner, loss, merge_stats, scale_bounds, scaled_params, search, simulate,
-                                    stack, traffic_summary)
+from zmerge_jax.calibration import FastRunner, loss, scale_bounds, scaled_params, search, simulate, stack
 from zmerge_jax.config import ConfigError, load_config
+from zmerge_jax.metrics import merge_stats, traffic_summary
 from zmerge_jax.types import StepEvents, make_params
 from tests.conftest import DEFAULT_CONFIG, ROOT
 
@@ -131,7 +131,7 @@ def test_zmerge_calibrate_end_to_end(tmp_path):
     assert (seed_dir / "seed_2_trajectory.npz").is_file()
     header = (seed_dir / "seed_2_series.csv").read_text().splitlines()[0]
     assert "merge_bin_0" in header and "merge_x_sum" in header
-    from sumo_validate.sim2sim import calibrated_config
+    from zmerge_jax.calibration import calibrated_config
     fitted = calibrated_config(written)
     assert fitted.surrogate.params == tuple(report["search"]["params"])
     assert list(fitted.surrogate.scales) == pytest.approx(report["search"]["best_scales"], rel=1e-3)
@@ -143,7 +143,7 @@ def test_zmerge_calibrate_end_to_end(tmp_path):
 def test_transfer_scores_are_kept_and_reused_only_for_the_same_policy(tmp_path):
     import hashlib
 
-    from sumo_validate.sim2sim import transfer_scores
+    from zmerge_jax.apps.transfer import transfer_scores
 
     run = tmp_path / "run"
     run.mkdir()

@@ -7,7 +7,7 @@ import pytest
 from tests.sumo_reference import insertion_speed as reference_insertion_speed
 from zmerge_jax.dynamics.insertion import insertion_speed
 
-# Inserted speeds observed in SUMO 1.28 (sumo_validate/probe/insertion_fit.txt): getLeader gap (bumper gap
+# Inserted speeds observed in SUMO 1.28 (tools/sumo_probe/insertion_fit.txt): getLeader gap (bumper gap
 # minus minGap), leader speed -> inserted speed.
 SUMO_OBSERVED = [(54.47, 29.44, 32.00), (1.91, 30.93, 11.15), (13.50, 14.97, 15.26), (13.87, 15.75, 15.88),
                  (8.17, 15.72, 4.02), (2.35, 8.08, 0.00), (0.24, 6.13, 0.00)]

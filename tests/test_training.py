@@ -284,7 +284,7 @@ def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_pat
 
 @SMOKE_GROUP
 def test_checkpoint_errors_are_clear(smoke_run, tmp_path):
-    from zmerge_jax.training.checkpoint import CheckpointError, load_policy
+    from zmerge_jax.policy import CheckpointError, load_policy
     _, out, _ = smoke_run
     cfg, policy = load_policy(out, method="zmerge")
     assert cfg.env.method == "zmerge" and callable(policy)

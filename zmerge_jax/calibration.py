@@ -1,60 +1,36 @@
-"""Fitting the fast simulator to SUMO, and the traffic figures both simulators are compared on.
+"""Fitting the fast simulator to SUMO, and the fast side of the sim-to-sim sweeps.
 
-The same definitions serve both sides of the sim-to-sim comparison (docs/sim2sim.md):
-
-- ``merge_stats``: where this step's merges happened (a count per bin of the acceleration lane and the sum
-  of the mergers' x), a pure function on the fixed-slot arrays that the SUMO twin fills as well;
-- ``traffic_summary``: ``metrics.summarize`` plus the merge figures (``merge_x_mean_m``, ``merge_share``);
-- ``loss``: the mean of ((fast - SUMO) / tolerance)^2 over the compared metrics and demand levels.
+Both sides of the sim-to-sim comparison (docs/sim2sim.md) are measured by the same definitions
+(``metrics.merge_stats`` and ``metrics.traffic_summary``); ``loss`` is the mean of
+((fast - SUMO) / tolerance)^2 over the compared metrics and demand levels.
 
 The fast side runs many parameter sets at once: ``simulate`` vmaps ``G`` groups of parameters (candidate x
 demand level) over ``E`` roads each, with the same road keys in every group (common random numbers), so
 that candidates differ by their parameters and not by their luck. ``search`` is a cross-entropy search over
 the log of the ``surrogate`` scales (``CalibrateConfig``): each round draws ``population`` scale vectors,
 runs them all in one compiled call, and refits a Gaussian to the ``elites`` best.
+
+``fast_traffic`` and ``fast_trajectory`` are the fast side of the sim-to-sim sweeps (the SUMO side is
+``sumo_validate.sweeps``); ``calibrated_config`` reads a fitted ``surrogate`` back.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from zmerge_jax.config import CalibrateConfig, Config, DriverConfig, replace
-from zmerge_jax.metrics import summarize
+from zmerge_jax.config import CalibrateConfig, Config, DriverConfig, load_config, replace, to_dict
+from zmerge_jax.metrics import merge_stats, traffic_summary
 from zmerge_jax.rollout import scan_steps
 from zmerge_jax.simulator import Simulator
-from zmerge_jax.types import SimParams, SimState, StepEvents
+from zmerge_jax.types import SimParams
 
-MERGE_BINS = 10          # bins of the acceleration lane in ``merge_stats`` (10 m each on the default road)
 SPREAD_FLOOR = 0.05      # smallest std of a log-scale in the search (keeps a round from collapsing)
-
-
-def merge_stats(params: SimParams, state: SimState, events: StepEvents, num_bins: int = MERGE_BINS) -> dict:
-    """This step's merges: ``merge_bins`` (num_bins,) counts by x over [merge_start, accel_lane_end] and
-    ``merge_x_sum`` (the mergers' front-bumper x summed), on ``state`` = the snapshot after the step."""
-    road = params.road
-    x, merged = state.vehicles.x, events.merged
-    frac = (x - road.merge_start) / (road.accel_lane_end - road.merge_start)
-    b = jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
-    bins = jnp.sum((b[:, None] == jnp.arange(num_bins)) & merged[:, None], axis=0).astype(jnp.int32)
-    return dict(merge_bins=bins, merge_x_sum=jnp.sum(jnp.where(merged, x, 0.0)))
-
-
-def traffic_summary(series: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
-    """``metrics.summarize`` of ``series`` plus ``merge_x_mean_m`` (mean x of a merge) and ``merge_share``
-    (each bin's share of the merges) from ``merge_stats`` sums (``merge_bins`` (T, B), ``merge_x_sum`` (T,))."""
-    out = summarize({k: v for k, v in series.items() if k not in ("merge_bins", "merge_x_sum")},
-                    num_envs, num_steps, step_length)
-    bins = np.asarray(series["merge_bins"], np.float64).reshape(-1, np.shape(series["merge_bins"])[-1]).sum(axis=0)
-    merges = bins.sum()
-    out["merges"] = float(merges)
-    out["merge_x_mean_m"] = float(np.sum(series["merge_x_sum"]) / merges) if merges > 0 else math.nan
-    out["merge_share"] = (bins / merges if merges > 0 else np.full(bins.shape, math.nan)).tolist()
-    return out
 
 
 @partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps"))
@@ -193,3 +169,37 @@ def search(cfg: Config, targets: dict, progress: bool = True) -> dict:
         rounds.set_postfix(loss=f"{best['loss']:.3f}")
     return dict(params=list(c.params), best_scales=[float(s) for s in best["scales"]], best_loss=best["loss"],
                 identity_loss=identity_loss, history=history)
+
+
+# ---- the fast side of the sim-to-sim sweeps (the SUMO side: sumo_validate.sweeps) ----
+def surrogate_scales(cfg: Config) -> list:
+    """``cfg.surrogate`` as one scale per ``cfg.calibrate.params`` entry (1 where it sets none)."""
+    given = dict(zip(cfg.surrogate.params, cfg.surrogate.scales))
+    unfitted = [p for p in given if p not in cfg.calibrate.params]
+    if unfitted:
+        raise ValueError(f"surrogate.params {unfitted} are not in calibrate.params {list(cfg.calibrate.params)}")
+    return [float(given.get(p, 1.0)) for p in cfg.calibrate.params]
+
+
+def fast_traffic(cfg: Config, demands, envs: int, duration: float, seed: int, scales=None,
+                 penetration_rate: float | None = None, keep_series: bool = False) -> dict:
+    """The fast simulator at each demand factor with ``surrogate`` scales ``scales`` (None: ``cfg.surrogate``,
+    ``surrogate_scales``): ``{factor: traffic_summary}``."""
+    runner = FastRunner(cfg, tuple(demands), envs, duration, seed, penetration_rate)
+    return runner.run([surrogate_scales(cfg) if scales is None else scales], keep_series)[0]
+
+
+def fast_trajectory(cfg: Config, factor: float, penetration_rate: float, duration: float, seed: int):
+    """One fast-simulator road of ``cfg`` (its ``surrogate`` applied) at ``factor`` x demand: a ``Trajectory``."""
+    sim, params = Simulator.from_config(replace(cfg, traffic=dict(penetration_rate=penetration_rate)))
+    params = demand_params(params, factor)
+    k_reset, k_run = jax.random.split(jax.random.PRNGKey(seed))
+    steps = int(round(duration / cfg.sim.step_length))
+    run = jax.jit(lambda p, s, k: scan_steps(sim, p, s, k, steps, record=True)[1][1])
+    return jax.device_get(run(params, sim.reset(k_reset, params), k_run))
+
+
+def calibrated_config(path: str | Path, base: Config | None = None) -> Config:
+    """``base`` (default: the defaults) with the ``surrogate`` of the calibrated config at ``path``."""
+    fitted = load_config(path)
+    return replace(base or Config(), surrogate=to_dict(fitted.surrogate))

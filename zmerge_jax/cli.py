@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from zmerge_jax.config import ConfigError, load_config
+from zmerge_jax.methods import METHODS
 
 DEFAULT_CONFIG = "configs/default.yaml"
 
@@ -74,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-METHOD_CHOICES = ("zmerge", "baseline1", "baseline2", "baseline3", "hv")
+METHOD_CHOICES = tuple(METHODS)
 
 
 def _config_args(p):
@@ -89,7 +90,8 @@ def cmd_train(args) -> int:
     overrides = list(args.overrides) + ([f"env.method={args.method}"] if args.method else [])
     cfg = load_config(args.config, overrides)
     if cfg.env.method == "hv":
-        raise ConfigError("env.method = 'hv' has no agents to train; choose zmerge, baseline1, baseline2 or baseline3")
+        trainable = ", ".join(name for name, spec in METHODS.items() if spec.has_agents)
+        raise ConfigError(f"env.method = 'hv' has no agents to train; choose one of {trainable}")
     max_s = None if args.max_minutes is None else 60.0 * args.max_minutes
     summary = run_training(cfg, args.out, resume=args.resume, progress=not (args.no_progress or args.json),
                            max_seconds=max_s)
@@ -261,7 +263,7 @@ def main(argv=None) -> int:
         print(f"zmerge: config error: {err}", file=sys.stderr)
         return 2
     except Exception as err:
-        from zmerge_jax.training.checkpoint import CheckpointError
+        from zmerge_jax.policy import CheckpointError
         if isinstance(err, CheckpointError):
             print(f"zmerge: checkpoint error: {err}", file=sys.stderr)
             return 2

@@ -17,6 +17,8 @@ from typing import Any, Mapping
 
 import yaml
 
+from zmerge_jax.methods import METHODS
+
 
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the key and what is allowed."""
@@ -157,14 +159,11 @@ class RewardConfig:
                                                       "(0 = the paper's reward; see docs/training.md)")
 
 
-METHODS = ("zmerge", "baseline1", "baseline2", "baseline3", "hv")
-
-
 @dataclass(frozen=True)
 class EnvConfig:
     """The multi-agent environment: which method's action/observation masks, episode length, scales."""
 
-    method: str = field(default="zmerge", metadata=dict(doc="zmerge | baseline1 | baseline2 | baseline3 | hv"))
+    method: str = field(default="zmerge", metadata=dict(doc=" | ".join(METHODS)))
     episode_steps: int = _f(3000, 1, 10_000_000, doc="steps before truncation and auto-reset")
     time_scale: float = _f(10.0, 0.0, 1000.0, lo_open=True, doc="time to the MP is divided by this (then clipped to [-1, 1]), s")
     min_speed_for_time: float = _f(1.0, 0.0, 100.0, lo_open=True, doc="speed floor of time to the MP, m/s")

@@ -22,11 +22,14 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax.numpy as jnp
 import numpy as np
 
 from zmerge_jax.types import SimParams, SimState, StepEvents, VehicleState
+
+MERGE_BINS = 10  # bins of the acceleration lane in ``merge_stats`` (10 m each on the default road)
 
 
 def zone_queues(veh: VehicleState, zones, queue_speed):
@@ -144,3 +147,27 @@ def summarize_agents(series: dict) -> dict:
                                         if k.startswith("reward_") and k != "reward_sum"},
         "invalid_action_share_pct": 100.0 * per("invalid_actions"),
     }
+
+
+def merge_stats(params: SimParams, state: SimState, events: StepEvents, num_bins: int = MERGE_BINS) -> dict:
+    """This step's merges: ``merge_bins`` (num_bins,) counts by x over [merge_start, accel_lane_end] and
+    ``merge_x_sum`` (the mergers' front-bumper x summed), on ``state`` = the snapshot after the step."""
+    road = params.road
+    x, merged = state.vehicles.x, events.merged
+    frac = (x - road.merge_start) / (road.accel_lane_end - road.merge_start)
+    b = jnp.clip(jnp.floor(frac * num_bins).astype(jnp.int32), 0, num_bins - 1)
+    bins = jnp.sum((b[:, None] == jnp.arange(num_bins)) & merged[:, None], axis=0).astype(jnp.int32)
+    return dict(merge_bins=bins, merge_x_sum=jnp.sum(jnp.where(merged, x, 0.0)))
+
+
+def traffic_summary(series: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
+    """``summarize`` of ``series`` plus ``merge_x_mean_m`` (mean x of a merge) and ``merge_share``
+    (each bin's share of the merges) from ``merge_stats`` sums (``merge_bins`` (T, B), ``merge_x_sum`` (T,))."""
+    out = summarize({k: v for k, v in series.items() if k not in ("merge_bins", "merge_x_sum")},
+                    num_envs, num_steps, step_length)
+    bins = np.asarray(series["merge_bins"], np.float64).reshape(-1, np.shape(series["merge_bins"])[-1]).sum(axis=0)
+    merges = bins.sum()
+    out["merges"] = float(merges)
+    out["merge_x_mean_m"] = float(np.sum(series["merge_x_sum"]) / merges) if merges > 0 else math.nan
+    out["merge_share"] = (bins / merges if merges > 0 else np.full(bins.shape, math.nan)).tolist()
+    return out

@@ -77,13 +77,15 @@ def rollout(sim: Simulator, key: jax.Array, params: SimParams, num_envs: int, nu
             params_batched: bool = False):
     """E environments from an empty road for T steps. ``params_batched``: params leaves carry a leading E axis.
 
-    Returns (final states with a leading E axis, metrics dict of (E, T) arrays).
+    Returns (final states with a leading E axis, metrics dict of (E, T) arrays). The same path as
+    ``ChunkedRollout`` (``run_envs``: the environments sharded over the devices, in blocks of
+    ``sim.block_envs``), in one chunk of ``num_steps`` and keeping every environment's metrics.
     """
     p_axis = 0 if params_batched else None
     key_reset, key_run = jax.random.split(key)
     states = jax.vmap(sim.reset, in_axes=(0, p_axis))(jax.random.split(key_reset, num_envs), params)
-    final, (metrics, _) = scan_steps_envs(sim, params, states, jax.random.split(key_run, num_envs), num_steps,
-                                          params_batched=params_batched)
+    final, metrics, _ = run_envs(sim, params, states, jax.random.split(key_run, num_envs), num_steps,
+                                 per_env=True, params_batched=params_batched, sharding=env_sharding(num_envs))
     return final, metrics
 
 
@@ -190,8 +192,64 @@ def policy_rollout(env, policy, params: SimParams, num_envs: int, num_steps: int
     return {k: jnp.sum(v, axis=0) for k, v in run(carry, jax.random.split(k_run, num_envs)).items()}
 
 
+def run_envs(sim: Simulator, params: SimParams, states, env_keys: jax.Array, num_steps: int, env=None, policy=None,
+             record_env0: bool = False, per_env: bool = False, params_batched: bool = False, sharding=None):
+    """The one batched path of every rollout: E environments (leading axis E on ``states`` and ``env_keys``, and
+    on ``params`` if ``params_batched``) advanced ``num_steps`` steps, the bare simulator (``env`` None: AVs
+    drive as HVs) or the multi-agent environment under ``policy``.
+
+    The batch is split over the devices of ``sharding`` (``per_device``) and, on each, run block by block of
+    ``sim.block_envs`` environments (each block's whole run before the next: its state stays in the cache).
+    Returns (final states, per-step metrics: (E, T) with ``per_env``, else (T,) summed over the
+    environments, and the first environment's ``Trajectory`` with ``record_env0``, else None).
+    """
+    if env is not None and params_batched:
+        raise ValueError("run_envs: batched params are for the bare simulator (env=None)")
+
+    def block(p, states, env_keys):
+        if env is None:
+            final, (m, traj) = scan_steps_envs(sim, p, states, env_keys, num_steps, record=record_env0,
+                                               params_batched=params_batched)
+        else:
+            final, (m, traj) = scan_env_steps_envs(env, policy, p, states, env_keys, num_steps, record=record_env0)
+        if not per_env:
+            m = {k: jnp.sum(v, axis=0) for k, v in m.items()}
+        return final, m, jax.tree.map(lambda a: a[0], traj) if record_env0 else None
+
+    def local(p, states, env_keys):
+        """The environments given (all, or one device's share), block by block: final states, metrics (per
+        environment, or summed and with a leading axis of 1) and the first one's trajectory (leading axis 1)."""
+        n = env_keys.shape[0]
+        blocks = n // sim.block_envs if sim.block_envs and n % sim.block_envs == 0 else 1
+        if blocks == 1:
+            final, m, traj0 = block(p, states, env_keys)
+        else:
+            def split(a):
+                return a.reshape((blocks, n // blocks) + a.shape[1:])
+
+            def merge(a):
+                return a.reshape((n,) + a.shape[2:])
+            if params_batched:
+                final, m, traj0 = jax.lax.map(lambda b: block(*b), jax.tree.map(split, (p, states, env_keys)))
+            else:
+                final, m, traj0 = jax.lax.map(lambda b: block(p, *b), jax.tree.map(split, (states, env_keys)))
+            final = jax.tree.map(merge, final)
+            m = jax.tree.map(merge, m) if per_env else {k: jnp.sum(v, axis=0) for k, v in m.items()}
+            traj0 = jax.tree.map(lambda a: a[0], traj0)
+        return (final, m if per_env else {k: v[None] for k, v in m.items()},
+                jax.tree.map(lambda a: a[None], traj0) if record_env0 else None)
+
+    if params_batched:
+        final, m, traj0 = per_device(local, sharding)(params, states, env_keys)
+    else:  # params closed over: every device gets them whole
+        final, m, traj0 = per_device(lambda s, k: local(params, s, k), sharding)(states, env_keys)
+    if not per_env:  # one row per device: the environment sums add up
+        m = {k: jnp.sum(v, axis=0) for k, v in m.items()}
+    return final, m, jax.tree.map(lambda a: a[0], traj0)  # env 0 is the first device's first
+
+
 class ChunkedRollout:
-    """E environments advanced ``chunk_steps`` at a time by one compiled function.
+    """E environments advanced ``chunk_steps`` at a time by one compiled function (``run_envs``).
 
     Without ``env`` it runs the bare simulator (AVs drive as HVs); with ``env`` and ``policy`` the
     multi-agent environment. With several devices the environment batch is sharded over them.
@@ -204,42 +262,9 @@ class ChunkedRollout:
         self.env, self.policy = env, policy
         self.sharding = env_sharding(num_envs)
 
-        def block_chunk(states, env_keys):
-            """The chunk of one block of environments: final states, per-step metrics summed over them, and the
-            first one's trajectory."""
-            if env is None:
-                final, (m, traj) = scan_steps_envs(sim, params, states, env_keys, chunk_steps, record=record_env0)
-            else:
-                final, (m, traj) = scan_env_steps_envs(env, policy, params, states, env_keys, chunk_steps,
-                                                       record=record_env0)
-            sums = {k: jnp.sum(v, axis=0) for k, v in m.items()}
-            traj0 = jax.tree.map(lambda a: a[0], traj) if record_env0 else None
-            return final, sums, traj0
-
-        def local_chunk(states, env_keys):
-            """The chunk of the environments given (all, or one device's share), block by block of
-            ``sim.block_envs`` (each block's whole chunk runs before the next: its state stays in the cache):
-            final states, and per-step metrics summed over them and the first one's trajectory, each with a
-            leading axis of 1."""
-            n = env_keys.shape[0]
-            blocks = n // sim.block_envs if sim.block_envs and n % sim.block_envs == 0 else 1
-            if blocks == 1:
-                final, sums, traj0 = block_chunk(states, env_keys)
-            else:
-                def split(a):
-                    return a.reshape((blocks, n // blocks) + a.shape[1:])
-                final, sums, traj0 = jax.lax.map(lambda b: block_chunk(*b), jax.tree.map(split, (states, env_keys)))
-                final = jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), final)
-                sums = {k: jnp.sum(v, axis=0) for k, v in sums.items()}
-                traj0 = jax.tree.map(lambda a: a[0], traj0)
-            return (final, {k: v[None] for k, v in sums.items()},
-                    jax.tree.map(lambda a: a[None], traj0) if record_env0 else None)
-
         def chunk(states, env_keys):
-            final, sums, traj0 = per_device(local_chunk, self.sharding)(states, env_keys)
-            # one row per device: the environment sums add up, env 0 is the first device's first
-            sums = {k: jnp.sum(v, axis=0) for k, v in sums.items()}
-            return final, sums, jax.tree.map(lambda a: a[0], traj0)
+            return run_envs(sim, params, states, env_keys, chunk_steps, env=env, policy=policy,
+                            record_env0=record_env0, sharding=self.sharding)
 
         self._chunk = jax.jit(chunk)
         reset = sim.reset if env is None else env.reset

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax import compaction
+from zmerge_jax.accounting import ramp_events, stops
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.gather import scatter_min, take
@@ -205,17 +206,16 @@ class Simulator:
         dead_end = veh.active & (veh.lane == 0) & (veh.x > road.accel_lane_end)
         collided_move = collided_move | dead_end
         exited = veh.active & (veh.lane >= 1) & (veh.x >= road.length) & ~collided_move
-        on_accel = veh.active & (veh.lane == 0) & (veh.x >= road.merge_start)
-        stopped = veh.stopped | (on_accel & (veh.v < params.metrics.stop_speed))
-        newly_stopped = stopped & ~veh.stopped  # a ramp vehicle that stops has failed; counted once, now
+        stopped, newly_stopped = stops(road.merge_start, params.metrics.stop_speed, veh.active, veh.lane, veh.x, veh.v,
+                                       veh.stopped)
         gone = collided_move | exited
         veh = veh.replace(active=veh.active & ~gone, stopped=stopped)
+        lane_moved, remaining = veh.lane, veh.active
         keys = compact(moved_keys, ~take(gone, layout.slot(moved_keys)) & (layout.lane(moved_keys) < self.num_lanes))
 
         # 2. Lane changes (once, after movement).
         lc = lane_changes(params, layout, veh, keys, control)
         new_lane = veh.lane + lc.direction
-        merged = veh.active & (veh.lane == 0) & (new_lane == 1)
         veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
                           keep_right=lc.keep_right, merge_blocked=lc.merge_blocked,
                           lane_changes=veh.lane_changes + (lc.direction != 0))
@@ -233,11 +233,8 @@ class Simulator:
         keys = compact(keys, ~take(collided_lc, layout.slot(keys)) & (layout.lane(keys) < self.num_lanes))
 
         collided = collided_move | collided_lc
-        merge_success = merged & ~veh.stopped & ~collided_lc
-        # Ramp vehicles fail when they first stop on the acceleration lane, or when a collision removes one that
-        # had not stopped before or in its merge step; each ramp vehicle is counted once, success or failure.
-        ramp_pending = veh.from_ramp & ((veh.lane == 0) | merged)
-        ramp_failed = newly_stopped | (collided & ramp_pending & ~veh.stopped)
+        merged, merge_success, ramp_failed = ramp_events(veh.from_ramp, lane_moved, veh.lane, remaining, veh.stopped,
+                                                         newly_stopped, collided, collided_lc)
         counters = state.counters.add(inserted=inserted, exited=exited, collided=collided, is_av=veh.is_av,
                                       from_ramp=veh.from_ramp, merged=merged, merge_success=merge_success,
                                       ramp_failed=ramp_failed, lane_change=lc.direction)

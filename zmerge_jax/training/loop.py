@@ -29,8 +29,8 @@ import yaml
 
 from zmerge_jax.config import Config, to_dict
 from zmerge_jax.metrics import summarize, summarize_agents
+from zmerge_jax.policy import CHECKPOINT_FILE, CheckpointError, load_policy
 from zmerge_jax.training import checkpoint
-from zmerge_jax.training.checkpoint import CheckpointError
 from zmerge_jax.training.train import UPDATE_KEYS, Trainer
 
 HEADLINE = ("ramp_success_rate_pct", "average_speed_mps", "av_collision_rate_pct", "reward_per_agent_step")
@@ -138,7 +138,7 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         ts = jax.device_put(ts)
         log(f"resumed {out} at step {int(ts.step)}")
     else:
-        if (out / checkpoint.CHECKPOINT_FILE).exists():
+        if (out / CHECKPOINT_FILE).exists():
             raise CheckpointError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
         for p in (out / "train.csv", out / "eval.csv"):
             p.unlink(missing_ok=True)
@@ -241,7 +241,7 @@ def score_checkpoint(path: str | Path, episodes: int | None = None, steps: int |
     from zmerge_jax.config import apply_overrides, from_dict, replace
     from zmerge_jax.rollout import policy_rollout
 
-    cfg, policy = checkpoint.load_policy(path)  # the policy acts for every agent
+    cfg, policy = load_policy(path)  # the policy acts for every agent
     t = cfg.train
     if duration is not None:
         steps = int(round(duration / cfg.sim.step_length))

@@ -19,11 +19,9 @@ import optax
 from flax import struct
 
 from zmerge_jax.config import Config
-from zmerge_jax.methods import NUM_ACTIONS, method_spec
+from zmerge_jax.networks import NUM_PARAMS, ParamActor, QNetwork
+from zmerge_jax.policy import NEG_INF, greedy, init_networks, networks
 from zmerge_jax.training.buffer import Transition
-from zmerge_jax.training.networks import NUM_PARAMS, ParamActor, QNetwork
-
-NEG_INF = -1e9
 
 
 @struct.dataclass
@@ -54,10 +52,9 @@ class PDQN:
 
     @classmethod
     def from_config(cls, cfg: Config, obs_dim: int) -> "PDQN":
-        spec = method_spec(cfg.env.method)
-        t, a = cfg.train, cfg.agent
-        return cls(actor_net=ParamActor(tuple(a.hidden)), q_net=QNetwork(tuple(a.hidden), a.multi_pass),
-                   action_mask=tuple(bool(k in spec.actions) for k in range(NUM_ACTIONS)), obs_dim=obs_dim,
+        t = cfg.train
+        actor_net, q_net, mask = networks(cfg)
+        return cls(actor_net=actor_net, q_net=q_net, action_mask=mask, obs_dim=obs_dim,
                    gamma=t.gamma, huber_delta=t.huber_delta, target_update=t.target_update, lr_actor=t.lr_actor,
                    lr_q=t.lr_q, grad_clip=t.grad_clip)
 
@@ -74,10 +71,7 @@ class PDQN:
         return self._opt(self.lr_q)
 
     def init(self, key) -> Learner:
-        ka, kq = jax.random.split(key)
-        obs = jnp.zeros((1, self.obs_dim), jnp.float32)
-        actor = self.actor_net.init(ka, obs)
-        q = self.q_net.init(kq, obs, jnp.zeros((1, NUM_PARAMS), jnp.float32))
+        actor, q = init_networks(self.actor_net, self.q_net, self.obs_dim, key)
         return Learner(actor=actor, q=q, actor_target=actor, q_target=q, opt_actor=self.opt_actor.init(actor),
                        opt_q=self.opt_q.init(q), updates=jnp.zeros((), jnp.int32))
 
@@ -88,9 +82,7 @@ class PDQN:
     # -- acting -------------------------------------------------------------------------------------
     def greedy(self, actor, q, obs):
         """(kind, x, masked Q-values) of the greedy policy for a batch of observations (..., D)."""
-        x = self.actor_net.apply(actor, obs)
-        qv = jnp.where(self.mask, self.q_net.apply(q, obs, x), NEG_INF)
-        return jnp.argmax(qv, axis=-1).astype(jnp.int32), x, qv
+        return greedy(self.actor_net, self.q_net, self.action_mask, actor, q, obs)
 
     def explore(self, key, actor, q, obs, epsilon, param_noise):
         """Epsilon-greedy over k with uniform parameters; Gaussian noise on the parameters otherwise."""

@@ -27,10 +27,10 @@ from flax import struct
 
 from zmerge_jax.config import Config
 from zmerge_jax.env import EnvState, MergeEnv
-from zmerge_jax.methods import KEEP
 from zmerge_jax.rollout import env_sharding, env_step_reduce, per_device, policy_rollout
 from zmerge_jax.training.buffer import ReplayBuffer, Transition, buffer_add, buffer_init, buffer_sample
-from zmerge_jax.training.networks import NUM_PARAMS, make_action
+from zmerge_jax.networks import NUM_PARAMS
+from zmerge_jax.policy import act_packed, greedy_policy
 from zmerge_jax.training.pdqn import PDQN, Learner
 from zmerge_jax.types import SimParams
 from zmerge_jax.v2x import OBS_DIM
@@ -67,29 +67,6 @@ def randomize_params(cfg: Config, base: SimParams, key) -> SimParams:
     f = jax.random.uniform(k_flow, (2,), minval=1.0 - r.demand_spread, maxval=1.0 + r.demand_spread)
     traffic = base.traffic.replace(mainline_flow=base.traffic.mainline_flow * f[0], ramp_flow=base.traffic.ramp_flow * f[1])
     return base.replace(driver=driver, traffic=traffic)
-
-
-def pack_agents(agents, capacity: int):
-    """Flat indices of the first ``capacity`` True entries of ``agents`` (any shape) and their validity."""
-    flat = agents.reshape(-1)
-    (idx,) = jnp.nonzero(flat, size=capacity, fill_value=flat.shape[0])
-    return idx, idx < flat.shape[0]
-
-
-def act_packed(agent_fn, obs, agents, capacity: int, limits):
-    """Run ``agent_fn(obs_rows) -> (kind, x)`` on the packed agents; every other slot keeps.
-
-    Returns (HybridAction of agents' shape, (row of each packed entry, valid, obs_rows, kind_rows, x_rows)).
-    """
-    n_flat = agents.size
-    idx, valid = pack_agents(agents, capacity)
-    rows = jnp.minimum(idx, n_flat - 1)
-    obs_rows = obs.reshape(n_flat, obs.shape[-1])[rows]
-    kind_rows, x_rows = agent_fn(obs_rows)
-    kind = jnp.full((n_flat,), KEEP, jnp.int32).at[idx].set(kind_rows, mode="drop")
-    x = jnp.zeros((n_flat, NUM_PARAMS), jnp.float32).at[idx].set(x_rows, mode="drop")
-    action = make_action(kind.reshape(agents.shape), x.reshape(agents.shape + (NUM_PARAMS,)), limits)
-    return action, (rows, valid, obs_rows, kind_rows, x_rows)
 
 
 class Trainer:
@@ -220,7 +197,9 @@ class Trainer:
     def policy(self, learner: Learner):
         """The greedy policy of ``learner`` as a ``Policy`` of one environment (``agents.reference``), acting for
         every agent (no packing limit: an evaluation never falls back to keep)."""
-        return greedy_policy(self.agent, learner.actor, learner.q, self.env.limits, self.num_slots)
+        a = self.agent
+        return greedy_policy(a.actor_net, a.q_net, a.action_mask, learner.actor, learner.q, self.env.limits,
+                             self.num_slots)
 
     def evaluate_reference(self, name: str, key):
         """Per-step metrics of the reference policy ``name`` (``agents.reference.POLICIES``) on the evaluation roads."""
@@ -241,17 +220,6 @@ class Trainer:
 @functools.lru_cache(maxsize=8)
 def _cached_trainer(cfg: Config) -> Trainer:
     return Trainer(cfg)
-
-
-def greedy_policy(agent: PDQN, actor, q, limits, capacity: int):
-    """``policy(key, obs, state, params) -> HybridAction``: the greedy P-DQN action for the environment's agents
-    (packed into ``capacity`` rows), keep for every other slot."""
-    def policy(key, obs, state, params):
-        def greedy(obs_rows):
-            kind, x, _ = agent.greedy(actor, q, obs_rows)
-            return kind, x
-        return act_packed(greedy, obs, state.agents, min(capacity, obs.shape[0]), limits)[0]
-    return policy
 
 
 def make_train(cfg: Config):

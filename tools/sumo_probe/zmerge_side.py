@@ -1,6 +1,6 @@
 """The zmerge side of the probe's table (docs/model.md): the same figures from the fast simulator.
 
-    .venv/bin/python sumo_validate/probe/zmerge_side.py [--envs 8]
+    .venv/bin/python tools/sumo_probe/zmerge_side.py [--envs 8]
 """
 import argparse
 import dataclasses

@@ -109,10 +109,11 @@ def resolve(spec: EvalSpec):
 
 
 
-def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
+def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
     """One closed-loop SUMO run; returns ``{"seed", "summary", "series"}`` (series: name -> (T,) array).
 
     ``progress`` (optional): a queue that receives ``(seed, steps done since the last message)``.
+    ``observer`` (optional): called after each step with ``(state before the step, action, info)``.
     """
     import jax
 
@@ -135,6 +136,7 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
             t0 = time.perf_counter()
             action = jax.block_until_ready(decide(key_policy, obs, state, params))
             t1 = time.perf_counter()
+            state_before = state
             obs, state, reward, done, info = twin.step(key_step, action)
             row = dict(info["metrics"], reward_sum=reward.sum(), agent_steps=info["agents"].sum(),
                        agent_dones=done.sum(), invalid_actions=sum(info["invalid_actions"].values()),
@@ -145,6 +147,8 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
                 merges.append(jax.device_get(merge_fn(params, info["sim_state"], info["events"])))
                 v = info["sim_state"].vehicles
                 traj.append(jax.device_get((v.x, v.v, v.lane, v.active)))
+            if observer is not None:
+                observer(state_before, action, info)
             decision_s.append(t1 - t0)
             step_s.append(t2 - t0)
             if progress is not None and (t + 1) % PROGRESS_EVERY == 0:

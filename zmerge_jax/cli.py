@@ -5,6 +5,7 @@
     zmerge eval --checkpoint runs/NAME [--pr 0.6] [--episodes N] [--json]
     zmerge sumo-eval [--checkpoint runs/NAME | --policy keep|rule] [--pr 0.6] [--seeds 5] [--json]   (SUMO twin)
     zmerge calibrate [--config configs/default.yaml] [--out results/calibration] [--write-config PATH]
+    zmerge render [--checkpoint runs/NAME | --policy rule] [--sumo] [--from S --to S] [--out merge.gif|.mp4|.html]
 """
 from __future__ import annotations
 
@@ -71,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     from sumo_validate.cli import add_calibrate_parser, add_parser as add_sumo_eval  # SUMO is imported when it runs
     add_sumo_eval(sub)
     add_calibrate_parser(sub)
+    from zmerge_jax.apps.render import add_parser as add_render
+    add_render(sub)
     return parser
 
 

@@ -17,7 +17,7 @@ $(PY):
 	$(PY) -m pip install --quiet --upgrade pip
 
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install --quiet -e ".[dev,sumo,pettingzoo]"
+	$(PY) -m pip install --quiet -e ".[dev,sumo,pettingzoo,render]"
 	touch $(STAMP)
 
 install: $(STAMP)

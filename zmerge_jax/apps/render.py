@@ -26,6 +26,7 @@ import base64
 import dataclasses
 import io
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -45,6 +46,8 @@ DEFAULT_SCALE = 5.0        # px per m
 CHUNK_STEPS = 100          # fast-simulator steps per compiled chunk (one compile, a progress bar)
 VEHICLE_WIDTH_M = 1.8      # SUMO's default passenger-car width (drawing only)
 SHADE_LEVELS = 16          # speed shades per vehicle colour
+JAX_CACHE_ENV = "ZMERGE_JAX_CACHE"
+CACHE_MIN_COMPILE_S = 1.0  # compiles shorter than this are not cached
 FFMPEG_HINT = ("MP4 needs ffmpeg, and none was found: install it (e.g. apt-get install ffmpeg) or the render extra "
                "(pip install -e '.[render]', which ships a binary in imageio-ffmpeg); or write .gif or .html")
 
@@ -738,6 +741,17 @@ def add_parser(subparsers):
     return p
 
 
+def use_compilation_cache() -> Path:
+    """JAX's persistent compilation cache in ``$ZMERGE_JAX_CACHE`` (default ``~/.cache/zmerge/jax``): a second
+    render of the same config and policy skips most of the compile, which is most of a short render."""
+    import jax
+
+    path = Path(os.environ.get(JAX_CACHE_ENV) or Path.home() / ".cache" / "zmerge" / "jax")
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return path
+
+
 def main(args) -> int:
     from zmerge_jax.config import ConfigError
 
@@ -757,6 +771,7 @@ def main(args) -> int:
                         settings=SumoSettings(cache_dir=args.cache_dir) if args.cache_dir else SumoSettings())
         req = RenderRequest(out=args.out, start_s=args.start, end_s=args.end, fps=args.fps, seed=args.seed,
                             sumo=args.sumo, scale=args.scale, progress=not args.no_progress)
+        use_compilation_cache()
         out = render(spec, req)
     except (RenderError, ConfigError, EvalError, NetworkError, SettingsError, SumoNotAvailable) as err:
         print(f"zmerge render: {err}", file=sys.stderr)

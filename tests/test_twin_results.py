@@ -1,0 +1,84 @@
+"""The twin's per-seed results against values recorded with the per-vehicle getter code path (commit in the
+reference file), so that the faster reading (libsumo subscriptions, one compiled call per step) is shown to
+change no result.
+
+The reference, ``tests/data/twin_reference.json``, holds for each case every figure of the seed's summary (except
+wall times and latencies) and a digest of its per-step series. It was written by this module run as a script
+(``python tests/test_twin_results.py --write``) at the commit it names, before the twin's reading changed; run at
+a later commit it rewrites the file, which is only right when a result is meant to change.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "tests" / "data" / "twin_reference.json"
+DURATION_S = 20.0
+CASES = {  # name -> (policy, overrides, SUMO seed); development seeds (docs/seeds.md)
+    "rule_zmerge_pr06": ("rule", ("traffic.penetration_rate=0.6",), 11),
+    "random_zmerge_pr06": ("random", ("traffic.penetration_rate=0.6",), 12),
+    "random_baseline3_pr04": ("random", ("traffic.penetration_rate=0.4", "env.method=baseline3"), 13),
+}
+COMMON = ("traffic.max_vehicles=64",)
+TIMING = ("decision_ms", "step_ms", "wall_s")  # prefixes of what is measured, not computed
+
+
+def run_case(name: str, cache_dir: str) -> dict:
+    from sumo_validate.evaluate import EvalSpec, run_seed
+    from sumo_validate.settings import SumoSettings
+
+    policy, overrides, seed = CASES[name]
+    spec = EvalSpec(config=str(ROOT / "configs" / "default.yaml"), overrides=COMMON + overrides, policy=policy,
+                    duration=DURATION_S, settings=SumoSettings(cache_dir=cache_dir))
+    result = run_seed(spec, seed)
+    summary = {k: v for k, v in result["summary"].items() if not k.startswith(TIMING)}
+    series = {k: v for k, v in result["series"].items() if not k.startswith(TIMING)}
+    digest = hashlib.sha256()
+    for k in sorted(series):
+        digest.update(k.encode() + np.asarray(series[k], np.float64).tobytes())
+    return dict(summary=summary, series_sha256=digest.hexdigest(), series_keys=sorted(series),
+                series_sums={k: float(np.sum(series[k])) for k in sorted(series)})
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_per_seed_results_are_those_of_the_getter_code_path(name, tmp_path_factory):
+    pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
+    expected = json.loads(REFERENCE.read_text())["cases"][name]
+    got = run_case(name, str(tmp_path_factory.getbasetemp() / "sumo_cache"))
+    assert got["series_keys"] == expected["series_keys"]
+    for key, value in expected["summary"].items():  # readable first: which figure moved
+        both_nan = isinstance(value, float) and np.isnan(value) and np.isnan(got["summary"][key])
+        assert both_nan or got["summary"][key] == value, key
+    for key, value in expected["series_sums"].items():
+        assert got["series_sums"][key] == value, key
+    assert got["series_sha256"] == expected["series_sha256"]  # and every step of every series
+
+
+def main() -> int:
+    import tempfile
+
+    if "--write" not in sys.argv:
+        print(__doc__)
+        return 2
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "sumo_validate", "zmerge_jax"], cwd=ROOT,
+                           capture_output=True, text=True).stdout.strip()
+    with tempfile.TemporaryDirectory() as cache:
+        cases = {name: run_case(name, cache) for name in CASES}
+    REFERENCE.parent.mkdir(parents=True, exist_ok=True)
+    REFERENCE.write_text(json.dumps(dict(commit=commit, uncommitted_changes=bool(dirty), duration_s=DURATION_S,
+                                         cases=cases), indent=1, default=float) + "\n")
+    print(f"wrote {REFERENCE} at {commit}{' (with uncommitted changes)' if dirty else ''}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    sys.exit(main())

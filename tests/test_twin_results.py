@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "tests" / "data" / "twin_reference.json"
-DURATION_S = 20.0
+DURATION_S = 40.0
 CASES = {  # name -> (policy, overrides, SUMO seed); development seeds (docs/seeds.md)
     "rule_zmerge_pr06": ("rule", ("traffic.penetration_rate=0.6",), 11),
     "random_zmerge_pr06": ("random", ("traffic.penetration_rate=0.6",), 12),

@@ -11,9 +11,14 @@ length of ``vehicle.getIDList()``; zmerge: active slots). Measured, each the bes
 - libsumo, reading: plus lane, position and speed of every vehicle (what the twin reads each step);
 - zmerge_jax: ``zmerge_jax.rollout.rollout`` of ``--envs`` environments (compiled first, then timed);
 - the closed-loop SUMO step with a reference policy (default rule, PR 0.6): ``sumo_validate.evaluate.run_seed``,
-  its per-step wall times (policy, profiler, libsumo control, SUMO step, reading back, reward, observation).
+  its per-step wall times (policy, profiler, libsumo control, SUMO step, reading back, reward, observation),
+  in a fresh process per run (as ``zmerge sumo-eval`` runs a seed), and the same run again timed with the
+  process's CPU clock (``time.process_time``: what the step costs, less exposed to other load on the machine).
+  ``--compare-with DIR`` times another checkout's closed loop (e.g. an older commit, ``git worktree add``)
+  the same way, alternating with this one, in the same run.
 
     python benchmarks/sumo_throughput.py [--duration 300] [--envs 1 1024] [--repeat 2] [--json]
+    python benchmarks/sumo_throughput.py --closed-loop-only --compare-with /tmp/zmerge-before --repeat 3
 """
 from __future__ import annotations
 
@@ -39,7 +44,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.rollout import rollout  # noqa: E402
 from zmerge_jax.simulator import Simulator  # noqa: E402
-from sumo_validate.evaluate import EvalSpec, run_seed  # noqa: E402
 from sumo_validate.network import build_scenario  # noqa: E402
 from sumo_validate.settings import SumoSettings, import_sumo  # noqa: E402
 
@@ -111,16 +115,54 @@ def zmerge_rollout(cfg, num_envs, num_steps, repeat):
                 compile_and_first_run_s=compile_and_first)
 
 
-def closed_loop(args, settings):
-    spec = EvalSpec(config=str(args.config), overrides=(f"traffic.penetration_rate={args.pr}",), policy=args.policy,
-                    duration=args.duration, settings=settings)
-    result = run_seed(spec, SEED)
-    s, series = result["summary"], result["series"]
-    loop_s = float(series["step_ms"][1:].sum()) / 1e3  # step 0 compiles
-    return dict(wall_s=loop_s, steps=len(series["step_ms"]) - 1, vehicle_steps=float(series["active"][1:].sum()),
-                agent_steps=float(series["agent_steps"][1:].sum()), policy=args.policy, penetration_rate=args.pr,
-                step_ms_p50=s["step_ms_p50"], step_ms_p90=s["step_ms_p90"],
-                decision_ms_p50=s["decision_ms_p50"], decision_ms_p90=s["decision_ms_p90"])
+CLOSED_LOOP_CHILD = r"""
+import json, sys, time, types
+root, a = sys.argv[1], json.loads(sys.argv[2])
+sys.path.insert(0, root)
+import sumo_validate.evaluate as ev
+from sumo_validate.settings import SumoSettings
+if a["clock"] == "cpu":  # run_seed's own timings, read from the process's CPU clock
+    ev.time = types.SimpleNamespace(perf_counter=time.process_time)
+spec = ev.EvalSpec(config=a["config"], overrides=tuple(a["overrides"]), policy=a["policy"], duration=a["duration"],
+                   settings=SumoSettings(cache_dir=a["cache_dir"]))
+r = ev.run_seed(spec, a["seed"])
+s, series = r["summary"], r["series"]
+print(json.dumps(dict(loop_s=float(series["step_ms"][1:].sum()) / 1e3, steps=len(series["step_ms"]) - 1,
+                      vehicle_steps=float(series["active"][1:].sum()), agent_steps=float(series["agent_steps"][1:].sum()),
+                      **{k: s[k] for k in ("step_ms_p50", "step_ms_p90", "decision_ms_p50", "decision_ms_p90")})))
+"""
+
+
+def closed_loop_run(root, args, settings, clock):
+    """``run_seed`` of the checkout at ``root`` in a fresh process; ``clock``: "wall" or "cpu"."""
+    child = dict(config=str(Path(root) / "configs" / "default.yaml"), overrides=[f"traffic.penetration_rate={args.pr}"],
+                 policy=args.policy, duration=args.duration, cache_dir=settings.cache_dir, seed=SEED, clock=clock)
+    out = subprocess.run([sys.executable, "-c", CLOSED_LOOP_CHILD, str(root), json.dumps(child)], check=True,
+                         capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def closed_loop(roots, args, settings):
+    """Each checkout's closed loop, ``--repeat`` times, the checkouts alternating; per checkout the run with the
+    lowest wall p50 and, from the CPU-clock runs, the lowest CPU p50."""
+    runs = {root: {"wall": [], "cpu": []} for root in roots}
+    for _ in range(args.repeat):
+        for root in roots:
+            for clock in ("wall", "cpu"):
+                runs[root][clock].append(closed_loop_run(root, args, settings, clock))
+    rows = {}
+    for root in roots:
+        best = min(runs[root]["wall"], key=lambda r: r["step_ms_p50"])
+        cpu = min(runs[root]["cpu"], key=lambda r: r["step_ms_p50"])
+        rows[root] = dict(wall_s=best["loop_s"], steps=best["steps"], vehicle_steps=best["vehicle_steps"],
+                          agent_steps=best["agent_steps"], policy=args.policy, penetration_rate=args.pr,
+                          step_ms_p50=best["step_ms_p50"], step_ms_p90=best["step_ms_p90"],
+                          decision_ms_p50=best["decision_ms_p50"], decision_ms_p90=best["decision_ms_p90"],
+                          cpu_step_ms_p50=cpu["step_ms_p50"], cpu_step_ms_p90=cpu["step_ms_p90"],
+                          cpu_decision_ms_p50=cpu["decision_ms_p50"],
+                          all_wall_p50=[r["step_ms_p50"] for r in runs[root]["wall"]],
+                          all_cpu_p50=[r["step_ms_p50"] for r in runs[root]["cpu"]])
+    return rows
 
 
 def rates(row):
@@ -138,6 +180,9 @@ def main() -> int:
     parser.add_argument("--policy", default="rule", help="policy of the closed-loop step")
     parser.add_argument("--pr", type=float, default=0.6, help="penetration rate of the closed-loop step")
     parser.add_argument("--host-devices", type=int, default=1, help="XLA CPU devices (read before JAX starts)")
+    parser.add_argument("--closed-loop-only", action="store_true", help="only the closed-loop rows")
+    parser.add_argument("--compare-with", default=None, metavar="DIR",
+                        help="another checkout whose closed loop is timed too (alternating with this one)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -145,12 +190,19 @@ def main() -> int:
     settings = SumoSettings(cache_dir=tempfile.mkdtemp(prefix="zmerge_bench_sumo_"))
     scenario = build_scenario(cfg, settings, args.duration)
     num_steps = int(round(args.duration / cfg.sim.step_length))
-    rows = {"sumo binary": rates(sumo_binary(scenario, args.repeat)),
-            "libsumo, bare": rates(libsumo_loop(scenario, num_steps, args.repeat, read=False)),
-            "libsumo, reading lane/pos/speed": rates(libsumo_loop(scenario, num_steps, args.repeat, read=True))}
-    for n in args.envs:
-        rows[f"zmerge_jax, {n} envs"] = rates(zmerge_rollout(cfg, n, num_steps, args.repeat))
-    rows[f"SUMO closed loop, {args.policy} policy, PR {args.pr}"] = rates(closed_loop(args, settings))
+    rows = {"sumo binary": rates(sumo_binary(scenario, args.repeat))}
+    if not args.closed_loop_only:
+        rows["libsumo, bare"] = rates(libsumo_loop(scenario, num_steps, args.repeat, read=False))
+        rows["libsumo, reading lane/pos/speed"] = rates(libsumo_loop(scenario, num_steps, args.repeat, read=True))
+        for n in args.envs:
+            rows[f"zmerge_jax, {n} envs"] = rates(zmerge_rollout(cfg, n, num_steps, args.repeat))
+    roots = [ROOT] + ([Path(args.compare_with).resolve()] if args.compare_with else [])
+    loops = closed_loop(roots, args, settings)
+    names = {ROOT: f"SUMO closed loop, {args.policy} policy, PR {args.pr}"}
+    if args.compare_with:
+        names[roots[1]] = f"SUMO closed loop ({roots[1].name}), {args.policy} policy, PR {args.pr}"
+    for root in roots:
+        rows[names[root]] = rates(loops[root])
     reference = rows["sumo binary"]["vehicle_steps_per_s"]
     for row in rows.values():
         row["ratio_to_sumo_binary"] = row["vehicle_steps_per_s"] / reference
@@ -165,9 +217,16 @@ def main() -> int:
     for name, row in rows.items():
         print(f"{name:<44} {row['steps_per_s']:>10,.0f} {row['vehicle_steps_per_s']:>16,.0f} "
               f"{row['ratio_to_sumo_binary']:>14.2f}")
-    cl = rows[f"SUMO closed loop, {args.policy} policy, PR {args.pr}"]
-    print(f"closed-loop step p50 {cl['step_ms_p50']:.2f} ms, p90 {cl['step_ms_p90']:.2f} ms; "
-          f"decision p50 {cl['decision_ms_p50']:.3f} ms, p90 {cl['decision_ms_p90']:.3f} ms")
+    for root in roots:
+        cl = rows[names[root]]
+        print(f"{names[root]}: step p50 {cl['step_ms_p50']:.2f} ms, p90 {cl['step_ms_p90']:.2f} ms (CPU clock: p50 "
+              f"{cl['cpu_step_ms_p50']:.2f} ms, p90 {cl['cpu_step_ms_p90']:.2f} ms); decision p50 "
+              f"{cl['decision_ms_p50']:.3f} ms, p90 {cl['decision_ms_p90']:.3f} ms; wall p50 of each run "
+              f"{cl['all_wall_p50']}, CPU p50 of each run {cl['all_cpu_p50']}")
+    if args.compare_with:
+        new, old = rows[names[ROOT]], rows[names[roots[1]]]
+        print(f"this checkout / {roots[1].name}: step p50 {new['step_ms_p50'] / old['step_ms_p50']:.2f} (wall), "
+              f"{new['cpu_step_ms_p50'] / old['cpu_step_ms_p50']:.2f} (CPU clock)")
     return 0
 
 

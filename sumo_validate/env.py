@@ -16,7 +16,8 @@ Each step:
 2. ``simulationStep()``: SUMO moves, changes lanes, detects collisions (``--collision.action remove
    --collision.mingap-factor`` from the config) and inserts.
 3. SUMO's vehicles are read into the fixed-slot ``SimState`` (``Simulator.state_from_arrays`` plus an
-   ``active`` mask): a vehicle keeps its slot while on the road, a slot freed in a step is not reused in
+   ``active`` mask) from one context subscription (every vehicle's lane, lane position and speed in one
+   libsumo call, in ``vehicle.getIDList()``'s order): a vehicle keeps its slot while on the road, a slot freed in a step is not reused in
    that step (as in zmerge_jax), x = the edge's offset + the lane position of the front bumper,
    acceleration = (v - v_prev) / dt, 0 in the insertion step. Departures, arrivals (exits), collisions,
    merges, lane changes, the insertion backlog (SUMO's pending vehicles per lane) and new arrivals into it
@@ -24,7 +25,11 @@ Each step:
    ``Simulator.step`` (a ramp vehicle fails when it first stops on the acceleration lane or is removed
    by a collision before or in its merge step; it succeeds when it reaches lane 1 without having stopped).
 4. ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
-   ``metrics.step_metrics`` (the same metric definitions) run on the snapshot.
+   ``rollout.env_step_metrics`` (the same per-step metrics as the fast simulator's, the agents' sums
+   included) run on the snapshot, with the building of the snapshot, as one compiled call.
+
+Per step there are two compiled calls (the action's profiling and decoding, then everything after SUMO's
+step) and a handful of array transfers; the libsumo calls are one read and one setter per control change.
 
 There is no truncation: an evaluation is one run of the scenario's duration. libsumo holds one SUMO per
 process; one ``SumoMergeEnv`` at a time in a process.
@@ -37,11 +42,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from zmerge_jax.actions import HybridAction
+from zmerge_jax.actions import PROFILER_REASONS, HybridAction
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.env import EnvState, MergeEnv
-from zmerge_jax.metrics import step_metrics
+from zmerge_jax.rollout import env_step_metrics
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents
 
 from sumo_validate.network import AV_TYPE, Scenario, build_scenario
@@ -51,6 +56,12 @@ SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (SUMO_NOTES.md)
 SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default laneChangeMode
 RELEASE_SPEED = -1.0                 # setSpeed(-1): the car-following model drives again
 COUNTER_NAMES = tuple(f.name for f in dataclasses.fields(Counters))
+CONTEXT_JUNCTION = "merge_point"  # the context subscription's centre (sumo_validate.network's MP node)
+CONTEXT_RANGE_M = 1e6             # ... and its range: the whole network
+FLOAT_FIELDS = ("x", "v", "accel", "min_gap")            # slot arrays, packed per dtype for the transfer
+INT_FIELDS = ("lane", "vehicle_id", "lane_changes", "depart_step")
+BOOL_FIELDS = ("active", "is_av", "from_ramp", "stopped")
+EVENT_FLAGS = ("exited", "collided", "merged", "merge_success", "inserted")
 
 
 class TwinError(RuntimeError):
@@ -75,10 +86,13 @@ class SumoMergeEnv:
         self.dt = cfg.sim.step_length
         self.scenario = scenario if scenario is not None else build_scenario(cfg, settings, duration)
         self.num_steps = int(round(self.scenario.duration / self.dt))
-        self._build = jax.jit(self._build_state)
         self._from_sim = jax.jit(self.env.state_from_sim)
-        self._act = jax.jit(self.env.act)
+        self._build = jax.jit(self._build_state)
+        self._act = jax.jit(self._act_step)
         self._after = jax.jit(self._after_step)
+        self._row_names: tuple = ()  # env_step_metrics' keys, in the order of the packed row
+        c = self.libsumo.constants
+        self._read_vars = (c.VAR_LANE_ID, c.VAR_LANEPOSITION, c.VAR_SPEED)
         self._running = False
         self.state: EnvState | None = None
 
@@ -96,13 +110,28 @@ class SumoMergeEnv:
                             backlog=backlog, step=step, next_id=next_id,
                             counters=Counters(**{k: jnp.asarray(v, jnp.int32) for k, v in counters.items()}))
 
-    def _after_step(self, key, params: SimParams, state: EnvState, new_sim: SimState, events: StepEvents):
-        obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
-        return obs, next_state, reward, done, terms, step_metrics(params, state.sim, new_sim, events, self.num_lanes)
+    def _act_step(self, params: SimParams, state: EnvState, action: HybridAction):
+        """``MergeEnv.act`` packed for one transfer: ((speed, min_gap) (2, N), (lane change, checked kind) (2, N),
+        (speed mask, agents) (2, N), invalid counts (5,)) with the checked kind -1 for non-agents."""
+        control, min_gap, kind, invalid = self.env.act(params, state, action)
+        return (jnp.stack([control.speed, min_gap]), jnp.stack([control.lane_change, jnp.where(state.agents, kind, -1)]),
+                jnp.stack([control.speed_mask, state.agents]), jnp.stack([invalid[k] for k in PROFILER_REASONS]))
 
-    def _sim_state(self) -> SimState:
-        return self._build(self.params, self._arrays, self._backlog, np.int32(self._step), np.int32(self._next_id),
-                           self._counters)
+    def _after_step(self, key, params: SimParams, state: EnvState, floats, ints, flags, lane_change, arrivals, backlog,
+                    step, next_id, counters, invalid):
+        """The snapshot from the packed slot arrays (``FLOAT_FIELDS`` ..., ``EVENT_FLAGS`` after ``BOOL_FIELDS``),
+        ``MergeEnv.after_sim_step`` on it and its ``env_step_metrics`` packed as one float32 row."""
+        arrays = {**dict(zip(FLOAT_FIELDS, floats)), **dict(zip(INT_FIELDS, ints)),
+                  **dict(zip(BOOL_FIELDS, flags[:len(BOOL_FIELDS)]))}
+        events = StepEvents(lane_change=lane_change, arrivals=arrivals,
+                            **dict(zip(EVENT_FLAGS, flags[len(BOOL_FIELDS):])))
+        new_sim = self._build_state(params, arrays, backlog, step, next_id, dict(zip(COUNTER_NAMES, counters)))
+        obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
+        info = dict(reward_terms=terms, invalid_actions=dict(zip(PROFILER_REASONS, invalid)), agents=state.agents,
+                    events=events, sim_state=new_sim)
+        row = env_step_metrics(self.env, params, state, reward, done, info)
+        self._row_names = tuple(sorted(row))  # static: set while tracing
+        return obs, next_state, reward, done, terms, jnp.stack([row[k].astype(jnp.float32) for k in self._row_names])
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, seed: int = 0):
@@ -110,6 +139,8 @@ class SumoMergeEnv:
         self.close()
         self.libsumo.start(self.scenario.sumo_args(seed))
         self._running = True
+        self.libsumo.junction.subscribeContext(CONTEXT_JUNCTION, self.libsumo.constants.CMD_GET_VEHICLE_VARIABLE,
+                                               CONTEXT_RANGE_M, self._read_vars)
         n = self.num_slots
         f32, i32 = np.zeros(n, np.float32), np.zeros(n, np.int32)
         self._arrays = dict(active=np.zeros(n, bool), x=f32.copy(), v=f32.copy(), accel=f32.copy(), lane=i32.copy(),
@@ -123,7 +154,8 @@ class SumoMergeEnv:
         self._counters = {k: 0 for k in COUNTER_NAMES}
         self._backlog = np.zeros(self.num_lanes, np.int32)
         self._step, self._next_id, self.teleports = 0, 0, 0
-        obs, self.state = self._from_sim(self.params, self._sim_state())
+        obs, self.state = self._from_sim(self.params, self._build(self.params, self._arrays, self._backlog, np.int32(0),
+                                                                  np.int32(0), self._counters))
         return obs, self.state
 
     def close(self) -> None:
@@ -152,53 +184,59 @@ class SumoMergeEnv:
         """One SUMO step under ``action``; returns ``(obs, state, reward, done, info)`` like ``MergeEnv.step``.
 
         ``info``: ``reward_terms``, ``invalid_actions``, ``checked_kind``, ``agents``, ``events``,
-        ``sim_state`` (the snapshot after the step), ``metrics`` (``step_metrics``), ``vehicle_ids`` (slot ->
-        SUMO id before the step).
+        ``sim_state`` (the snapshot after the step), ``metrics`` (``rollout.env_step_metrics`` as a dict of
+        floats: the fast simulator's per-step row, the agents' sums included), ``vehicle_ids`` (slot -> SUMO id
+        before the step). ``checked_kind``, ``agents``, ``invalid_actions`` and ``events`` are NumPy arrays.
         """
         if not self._running:
             raise TwinError("call reset() before step()")
         state = self.state
-        control, min_gap, kind, invalid = self._act(self.params, state, action)
-        self._apply(np.asarray(state.agents), jax.device_get(control), np.asarray(min_gap))
+        floats, ints, flags, invalid = jax.device_get(self._act(self.params, state, action))
+        (speed, min_gap), (lane_change, checked), (speed_mask, agents) = floats, ints, flags
+        self._apply(agents, speed, speed_mask, lane_change, min_gap)
         ids_before = list(self._vid)
         self.libsumo.simulationStep()
         events = self._read()
-        new_sim = self._sim_state()
-        obs, self.state, reward, done, terms, metrics = self._after(key, self.params, state, new_sim, events)
-        info = dict(reward_terms=terms, invalid_actions=invalid, checked_kind=jnp.where(state.agents, kind, -1),
-                    agents=state.agents, events=events, sim_state=new_sim, metrics=metrics, vehicle_ids=ids_before)
+        a = self._arrays
+        packed_flags = np.stack([a[k] for k in BOOL_FIELDS] + [getattr(events, k) for k in EVENT_FLAGS])
+        obs, self.state, reward, done, terms, row = self._after(
+            key, self.params, state, np.stack([a[k] for k in FLOAT_FIELDS]), np.stack([a[k] for k in INT_FIELDS]),
+            packed_flags, events.lane_change, events.arrivals, self._backlog, np.int32(self._step),
+            np.int32(self._next_id), np.array([self._counters[k] for k in COUNTER_NAMES], np.int32), invalid)
+        info = dict(reward_terms=terms, invalid_actions=dict(zip(PROFILER_REASONS, invalid)), checked_kind=checked,
+                    agents=agents, events=events, sim_state=self.state.sim,
+                    metrics=dict(zip(self._row_names, np.asarray(row).tolist())), vehicle_ids=ids_before)
         return obs, self.state, reward, done, info
 
-    def _apply(self, agents, control, min_gap) -> None:
-        """The decoded control of the agents, in libsumo (module docstring, step 1)."""
-        vehicle, s = self.libsumo.vehicle, self.settings
-        lateral = self.env.spec.lateral_by_agent
-        for slot in np.flatnonzero(agents | self._controlled):
-            vid = self._vid[slot]
-            if not agents[slot]:  # no longer an agent: SUMO drives it as an HV again
-                if self._speed_set[slot]:
-                    vehicle.setSpeed(vid, RELEASE_SPEED)
-                vehicle.setSpeedMode(vid, SUMO_DEFAULT_SPEED_MODE)
-                vehicle.setLaneChangeMode(vid, SUMO_DEFAULT_LANE_CHANGE_MODE)
-                self._controlled[slot] = self._speed_set[slot] = False
-                continue
-            if not self._controlled[slot]:
-                vehicle.setSpeedMode(vid, s.av_speed_mode)
-                if lateral:
-                    vehicle.setLaneChangeMode(vid, s.av_lane_change_mode)
-                self._controlled[slot] = True
-            if control.speed_mask[slot]:
-                vehicle.setSpeed(vid, float(control.speed[slot]))
-                self._speed_set[slot] = True
-            elif self._speed_set[slot]:
-                vehicle.setSpeed(vid, RELEASE_SPEED)
-                self._speed_set[slot] = False
-            if control.lane_change[slot] != 0:
-                # relative, so that a vehicle crossing onto the next edge in this step still changes as decided
-                vehicle.changeLaneRelative(vid, int(control.lane_change[slot]), self.dt)
-            if min_gap[slot] != self._arrays["min_gap"][slot]:
-                vehicle.setMinGap(vid, float(min_gap[slot]))
-                self._arrays["min_gap"][slot] = min_gap[slot]
+    def _apply(self, agents, speed, speed_mask, lane_change, min_gap) -> None:
+        """The decoded control of the agents, in libsumo (module docstring, step 1): one setter call per change."""
+        vehicle, s, vid = self.libsumo.vehicle, self.settings, self._vid
+        released = self._controlled & ~agents  # no longer an agent: SUMO drives it as an HV again
+        for slot in np.flatnonzero(released & self._speed_set):
+            vehicle.setSpeed(vid[slot], RELEASE_SPEED)
+        for slot in np.flatnonzero(released):
+            vehicle.setSpeedMode(vid[slot], SUMO_DEFAULT_SPEED_MODE)
+            vehicle.setLaneChangeMode(vid[slot], SUMO_DEFAULT_LANE_CHANGE_MODE)
+        self._controlled &= agents
+        self._speed_set &= agents
+        for slot in np.flatnonzero(agents & ~self._controlled):
+            vehicle.setSpeedMode(vid[slot], s.av_speed_mode)
+            if self.env.spec.lateral_by_agent:
+                vehicle.setLaneChangeMode(vid[slot], s.av_lane_change_mode)
+        self._controlled |= agents
+        commanded = agents & speed_mask
+        for slot in np.flatnonzero(commanded):
+            vehicle.setSpeed(vid[slot], float(speed[slot]))
+        for slot in np.flatnonzero(agents & ~speed_mask & self._speed_set):
+            vehicle.setSpeed(vid[slot], RELEASE_SPEED)
+        self._speed_set = np.where(agents, commanded, self._speed_set)
+        for slot in np.flatnonzero(agents & (lane_change != 0)):
+            # relative, so that a vehicle crossing onto the next edge in this step still changes as decided
+            vehicle.changeLaneRelative(vid[slot], int(lane_change[slot]), self.dt)
+        gap_changed = agents & (min_gap != self._arrays["min_gap"])
+        for slot in np.flatnonzero(gap_changed):
+            vehicle.setMinGap(vid[slot], float(min_gap[slot]))
+        self._arrays["min_gap"] = np.where(gap_changed, min_gap, self._arrays["min_gap"]).astype(np.float32)
 
     def _count_per_lane(self, vehicle_ids) -> np.ndarray:
         """(L,) flow vehicles per entry lane (vehicles added by hand, not from a flow, are not counted)."""
@@ -233,24 +271,33 @@ class SumoMergeEnv:
         free = ~prev_active  # a slot freed in this step is not reused before the next
 
         inserted = np.zeros(n, bool)
-        for vid in ts.vehicle.getIDList():
-            lane_id = ts.vehicle.getLaneID(vid)
-            if lane_id not in lane_map:
-                raise TwinError(f"vehicle {vid} is on lane {lane_id!r}, which is not part of the scenario")
-            lane, offset = lane_map[lane_id]
-            slot = self._slot.get(vid)
-            if slot is None:
-                free_slots = np.flatnonzero(free & ~inserted)
-                if free_slots.size == 0:
-                    raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n}; raise it")
-                slot = int(free_slots[0])
-                self._slot[vid], self._vid[slot] = slot, vid
+        # every vehicle on the road, in vehicle.getIDList()'s order: {id: {variable: value}}
+        seen = ts.junction.getContextSubscriptionResults(CONTEXT_JUNCTION)
+        if seen:
+            lane_var, pos_var, speed_var = self._read_vars
+            ids, values = list(seen), list(seen.values())
+            placed = [lane_map.get(v[lane_var]) for v in values]
+            if None in placed:
+                i = placed.index(None)
+                raise TwinError(f"vehicle {ids[i]} is on lane {values[i][lane_var]!r}, which is not part of the scenario")
+            slots = [self._slot.get(vid) for vid in ids]
+            new = [i for i, slot in enumerate(slots) if slot is None]
+            free_slots = np.flatnonzero(free)
+            if len(new) > free_slots.size:
+                raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n}; raise it")
+            for i, slot in zip(new, free_slots.tolist()):  # departures: a few per step at most
+                vid = ids[i]
+                slots[i], self._slot[vid], self._vid[slot] = slot, slot, vid
                 inserted[slot] = True
-                a["active"][slot], a["is_av"][slot], a["from_ramp"][slot] = True, ts.vehicle.getTypeID(vid) == AV_TYPE, lane == 0
+                a["active"][slot], a["is_av"][slot] = True, ts.vehicle.getTypeID(vid) == AV_TYPE
+                a["from_ramp"][slot] = placed[i][0] == 0
                 a["min_gap"][slot], a["vehicle_id"][slot], a["depart_step"][slot] = self.cfg.driver.min_gap, self._next_id, self._step
                 a["stopped"][slot], a["lane_changes"][slot] = False, 0
                 self._next_id += 1
-            a["lane"][slot], a["x"][slot], a["v"][slot] = lane, offset + ts.vehicle.getLanePosition(vid), ts.vehicle.getSpeed(vid)
+            lane, offset = np.array(placed).T
+            a["lane"][slots] = lane
+            a["x"][slots] = offset + np.array([v[pos_var] for v in values])
+            a["v"][slots] = np.array([v[speed_var] for v in values])
 
         stayed = a["active"] & ~inserted
         a["accel"] = np.where(stayed, (a["v"] - prev_v) / self.dt, 0.0).astype(np.float32)
@@ -267,8 +314,9 @@ class SumoMergeEnv:
         ramp_pending = a["from_ramp"] & (prev_lane == 0)
         ramp_failed = newly_stopped | (collided & ramp_pending & ~was_stopped)
 
+        # the insertion backlog (SUMO's pending vehicles per lane): loaded in, departed out
         arrivals = self._count_per_lane(ts.simulation.getLoadedIDList())
-        self._backlog = self._count_per_lane(ts.simulation.getPendingVehicles())
+        self._backlog = self._backlog + arrivals - self._count_per_lane(ts.simulation.getDepartedIDList())
 
         counters = Counters(**c).add(inserted=inserted, exited=exited, collided=collided, is_av=a["is_av"],
                                      from_ramp=a["from_ramp"], merged=merged, merge_success=merge_success,

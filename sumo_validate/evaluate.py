@@ -109,6 +109,18 @@ def resolve(spec: EvalSpec):
 
 
 
+def step_keys(key, num_steps: int) -> np.ndarray:
+    """(T, 2, key) host array of each step's (policy key, step key): ``key, k_policy, k_step = split(key, 3)``
+    step after step, computed in one compiled scan instead of a dispatch per step."""
+    import jax
+
+    def body(k, _):
+        k, k_policy, k_step = jax.random.split(k, 3)
+        return k, jax.numpy.stack([k_policy, k_step])
+
+    return np.asarray(jax.jit(lambda k: jax.lax.scan(body, k, None, length=num_steps)[1])(key))
+
+
 def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
     """One closed-loop SUMO run; returns ``{"seed", "summary", "series"}`` (series: name -> (T,) array).
 
@@ -128,20 +140,17 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
     with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
         params = twin.params
         obs, state = twin.reset(seed)
-        key = jax.random.PRNGKey(seed)
+        keys = step_keys(jax.random.PRNGKey(seed), twin.num_steps)
         rows, decision_s, step_s, merges, traj = [], [], [], [], []
         merge_fn = jax.jit(merge_stats)
         for t in range(twin.num_steps):
-            key, key_policy, key_step = jax.random.split(key, 3)
+            key_policy, key_step = keys[t]
             t0 = time.perf_counter()
             action = jax.block_until_ready(decide(key_policy, obs, state, params))
             t1 = time.perf_counter()
             state_before = state
             obs, state, reward, done, info = twin.step(key_step, action)
-            row = dict(info["metrics"], reward_sum=reward.sum(), agent_steps=info["agents"].sum(),
-                       agent_dones=done.sum(), invalid_actions=sum(info["invalid_actions"].values()),
-                       **{f"reward_{k}": v.sum() for k, v in info["reward_terms"].items()})
-            rows.append({k: float(v) for k, v in jax.device_get(row).items()})
+            rows.append(info["metrics"])  # rollout.env_step_metrics, as floats
             t2 = time.perf_counter()
             if spec.trace:
                 merges.append(jax.device_get(merge_fn(params, info["sim_state"], info["events"])))

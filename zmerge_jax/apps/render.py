@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zmerge_jax.methods import ACCELERATE, ACTION_NAMES, GAP, KEEP, LEFT, RIGHT
+from zmerge_jax.methods import ACCELERATE, GAP, KEEP, LEFT, RIGHT
 
 OUTPUT_KINDS = (".gif", ".mp4", ".html", ".png")
 DEFAULT_OUT = "merge.gif"
@@ -88,7 +88,7 @@ class Recording:
     policy's action and the profiler's checked kind (-1 for non-agents), and the step's metrics."""
 
     label: str
-    vehicles: dict   # name -> (T, N): x, v, lane, active, is_av, length-free fields of VehicleState
+    vehicles: dict           # name -> (T, N): the ``VehicleState`` fields x (m), v (m/s), lane, active, is_av
     agents: np.ndarray       # (T, N) bool
     kind: np.ndarray         # (T, N) int32, the policy's discrete action
     accel: np.ndarray        # (T, N) m/s^2, the policy's accelerate parameter
@@ -549,7 +549,7 @@ button {{ font-size: 15px; min-width: 80px; }}
 <img id="frame" alt="frame">
 <div class="bar"><button id="play">Pause</button><input id="slider" type="range" min="0" value="0">
 <span id="clock"></span></div>
-<p>Space: play/pause; left/right arrow: one frame back/forward. {note}</p>
+<p>Space: play/pause; left/right arrow: one frame back/forward.</p>
 <script>
 const frames = [
 """
@@ -582,7 +582,7 @@ class HtmlWriter:
         self.palette = _palette(painter)
         self.tmp = path.with_name(path.name + ".tmp")
         self.file = self.tmp.open("w")
-        self.file.write(HTML_HEAD.format(title=title, note=""))
+        self.file.write(HTML_HEAD.format(title=title))
 
     def add(self, img):
         from PIL import Image
@@ -782,5 +782,5 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["Recording", "Painter", "RenderError", "RenderRequest", "render", "record_fast", "record_sumo",
-           "frame_steps", "snapshot", "ACTION_NAMES"]
+__all__ = ["Recording", "Painter", "RenderError", "RenderRequest", "render", "simulate", "write", "record_fast",
+           "record_sumo", "frame_steps", "snapshot"]

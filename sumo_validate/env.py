@@ -22,8 +22,9 @@ Each step:
    position of the front bumper, acceleration = (v - v_prev) / dt, 0 in the insertion step. Departures,
    arrivals (exits), collisions, merges, lane changes, the insertion backlog (SUMO's pending vehicles per
    lane) and new arrivals into it (loaded vehicles per lane) become the step's ``StepEvents`` and
-   ``Counters`` with the accounting of ``Simulator.step`` (a ramp vehicle fails when it first stops on the acceleration lane or is removed
-   by a collision before or in its merge step; it succeeds when it reaches lane 1 without having stopped).
+   ``Counters`` with the accounting of ``Simulator.step`` (a ramp vehicle fails when it first stops on
+   the acceleration lane or is removed by a collision before or in its merge step; it succeeds when it
+   reaches lane 1 without having stopped).
 4. ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
    ``rollout.env_step_metrics`` (the same per-step metrics as the fast simulator's, the agents' sums
    included) run on the snapshot, with the building of the snapshot, as one compiled call.

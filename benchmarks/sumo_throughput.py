@@ -8,7 +8,8 @@ length of ``vehicle.getIDList()``; zmerge: active slots). Measured, each the bes
 - ``sumo`` binary: the whole run as one process (``--summary-output`` for the vehicle count), wall time
   including loading the network;
 - libsumo, bare: ``simulationStep()`` and ``getIDList()`` per step;
-- libsumo, reading: plus lane, position and speed of every vehicle (what the twin reads each step);
+- libsumo, reading: plus lane, position and speed of every vehicle with one getter each (what the twin reads
+  each step), and the same from one context subscription on the MP junction covering the network;
 - zmerge_jax: ``zmerge_jax.rollout.rollout`` of ``--envs`` environments (compiled first, then timed);
 - the closed-loop SUMO step with a reference policy (default rule, PR 0.6): ``sumo_validate.evaluate.run_seed``,
   its per-step wall times (policy, profiler, libsumo control, SUMO step, reading back, reward, observation),
@@ -49,6 +50,7 @@ from sumo_validate.settings import SumoSettings, import_sumo  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 1
+CONTEXT_JUNCTION, CONTEXT_RANGE_M = "merge_point", 1e6  # a context subscription covering the whole network
 
 
 def best_of(repeat, fn):
@@ -78,20 +80,32 @@ def sumo_binary(scenario, repeat):
 
 
 def libsumo_loop(scenario, num_steps, repeat, read):
+    """``read``: None, "getters" (the twin's reads) or "subscription" (one context subscription)."""
     ts, _ = import_sumo()
     lane_map = scenario.lane_map
     ts.start(scenario.sumo_args(SEED))  # warm-up: the first start in a process loads SUMO's data
     ts.close()
+    c = ts.constants
+    variables = (c.VAR_LANE_ID, c.VAR_LANEPOSITION, c.VAR_SPEED)
 
     def run():
         ts.start(scenario.sumo_args(SEED))
+        if read == "subscription":
+            ts.junction.subscribeContext(CONTEXT_JUNCTION, c.CMD_GET_VEHICLE_VARIABLE, CONTEXT_RANGE_M, variables)
         vehicle_steps = 0
         try:
             for _ in range(num_steps):
                 ts.simulationStep()
+                if read == "subscription":
+                    values = list(ts.junction.getContextSubscriptionResults(CONTEXT_JUNCTION).values())
+                    vehicle_steps += len(values)
+                    [lane_map[v[variables[0]]] for v in values]
+                    [v[variables[1]] for v in values]
+                    [v[variables[2]] for v in values]
+                    continue
                 ids = ts.vehicle.getIDList()
                 vehicle_steps += len(ids)
-                if read:
+                if read == "getters":
                     for vid in ids:
                         lane_map[ts.vehicle.getLaneID(vid)]
                         ts.vehicle.getLanePosition(vid)
@@ -192,8 +206,10 @@ def main() -> int:
     num_steps = int(round(args.duration / cfg.sim.step_length))
     rows = {"sumo binary": rates(sumo_binary(scenario, args.repeat))}
     if not args.closed_loop_only:
-        rows["libsumo, bare"] = rates(libsumo_loop(scenario, num_steps, args.repeat, read=False))
-        rows["libsumo, reading lane/pos/speed"] = rates(libsumo_loop(scenario, num_steps, args.repeat, read=True))
+        rows["libsumo, bare"] = rates(libsumo_loop(scenario, num_steps, args.repeat, read=None))
+        rows["libsumo, reading lane/pos/speed"] = rates(libsumo_loop(scenario, num_steps, args.repeat, read="getters"))
+        rows["libsumo, the same by subscription"] = rates(libsumo_loop(scenario, num_steps, args.repeat,
+                                                                       read="subscription"))
         for n in args.envs:
             rows[f"zmerge_jax, {n} envs"] = rates(zmerge_rollout(cfg, n, num_steps, args.repeat))
     roots = [ROOT] + ([Path(args.compare_with).resolve()] if args.compare_with else [])

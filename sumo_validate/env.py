@@ -16,8 +16,8 @@ Each step:
 2. ``simulationStep()``: SUMO moves, changes lanes, detects collisions (``--collision.action remove
    --collision.mingap-factor`` from the config) and inserts.
 3. SUMO's vehicles are read into the fixed-slot ``SimState`` (``Simulator.state_from_arrays`` plus an
-   ``active`` mask) from one context subscription (every vehicle's lane, lane position and speed in one
-   libsumo call, in ``vehicle.getIDList()``'s order): a vehicle keeps its slot while on the road, a slot
+   ``active`` mask; lane, lane position and speed by libsumo's getters, which cost less here than
+   libsumo's subscriptions, BENCHMARKS.md): a vehicle keeps its slot while on the road, a slot
    freed in a step is not reused in that step (as in zmerge_jax), x = the edge's offset + the lane
    position of the front bumper, acceleration = (v - v_prev) / dt, 0 in the insertion step. Departures,
    arrivals (exits), collisions, merges, lane changes, the insertion backlog (SUMO's pending vehicles per
@@ -30,7 +30,7 @@ Each step:
    included) run on the snapshot, with the building of the snapshot, as one compiled call.
 
 Per step there are two compiled calls (the action's profiling and decoding, then everything after SUMO's
-step) and a handful of array transfers; the libsumo calls are one read and one setter per control change.
+step) and a handful of array transfers; libsumo's setters are called only where a control changes.
 
 There is no truncation: an evaluation is one run of the scenario's duration. libsumo holds one SUMO per
 process; one ``SumoMergeEnv`` at a time in a process.
@@ -57,8 +57,6 @@ SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (SUMO_NOTES.md)
 SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default laneChangeMode
 RELEASE_SPEED = -1.0                 # setSpeed(-1): the car-following model drives again
 COUNTER_NAMES = tuple(f.name for f in dataclasses.fields(Counters))
-CONTEXT_JUNCTION = "merge_point"  # the context subscription's centre (sumo_validate.network's MP node)
-CONTEXT_RANGE_M = 1e6             # ... and its range: the whole network
 FLOAT_FIELDS = ("x", "v", "accel", "min_gap")            # slot arrays, packed per dtype for the transfer
 INT_FIELDS = ("lane", "vehicle_id", "lane_changes", "depart_step")
 BOOL_FIELDS = ("active", "is_av", "from_ramp", "stopped")
@@ -92,8 +90,6 @@ class SumoMergeEnv:
         self._act = jax.jit(self._act_step)
         self._after = jax.jit(self._after_step)
         self._row_names: tuple = ()  # env_step_metrics' keys, in the order of the packed row
-        c = self.libsumo.constants
-        self._read_vars = (c.VAR_LANE_ID, c.VAR_LANEPOSITION, c.VAR_SPEED)
         self._running = False
         self.state: EnvState | None = None
 
@@ -140,8 +136,6 @@ class SumoMergeEnv:
         self.close()
         self.libsumo.start(self.scenario.sumo_args(seed))
         self._running = True
-        self.libsumo.junction.subscribeContext(CONTEXT_JUNCTION, self.libsumo.constants.CMD_GET_VEHICLE_VARIABLE,
-                                               CONTEXT_RANGE_M, self._read_vars)
         n = self.num_slots
         f32, i32 = np.zeros(n, np.float32), np.zeros(n, np.int32)
         self._arrays = dict(active=np.zeros(n, bool), x=f32.copy(), v=f32.copy(), accel=f32.copy(), lane=i32.copy(),
@@ -272,15 +266,14 @@ class SumoMergeEnv:
         free = ~prev_active  # a slot freed in this step is not reused before the next
 
         inserted = np.zeros(n, bool)
-        # every vehicle on the road, in vehicle.getIDList()'s order: {id: {variable: value}}
-        seen = ts.junction.getContextSubscriptionResults(CONTEXT_JUNCTION)
-        if seen:
-            lane_var, pos_var, speed_var = self._read_vars
-            ids, values = list(seen), list(seen.values())
-            placed = [lane_map.get(v[lane_var]) for v in values]
+        ids = ts.vehicle.getIDList()
+        if ids:
+            get = ts.vehicle
+            lane_ids = [get.getLaneID(vid) for vid in ids]
+            placed = [lane_map.get(lane_id) for lane_id in lane_ids]
             if None in placed:
                 i = placed.index(None)
-                raise TwinError(f"vehicle {ids[i]} is on lane {values[i][lane_var]!r}, which is not part of the scenario")
+                raise TwinError(f"vehicle {ids[i]} is on lane {lane_ids[i]!r}, which is not part of the scenario")
             slots = [self._slot.get(vid) for vid in ids]
             new = [i for i, slot in enumerate(slots) if slot is None]
             free_slots = np.flatnonzero(free)
@@ -297,8 +290,8 @@ class SumoMergeEnv:
                 self._next_id += 1
             lane, offset = np.array(placed).T
             a["lane"][slots] = lane
-            a["x"][slots] = offset + np.array([v[pos_var] for v in values])
-            a["v"][slots] = np.array([v[speed_var] for v in values])
+            a["x"][slots] = offset + np.array([get.getLanePosition(vid) for vid in ids])
+            a["v"][slots] = np.array([get.getSpeed(vid) for vid in ids])
 
         stayed = a["active"] & ~inserted
         a["accel"] = np.where(stayed, (a["v"] - prev_v) / self.dt, 0.0).astype(np.float32)

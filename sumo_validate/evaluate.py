@@ -104,10 +104,23 @@ def resolve(spec: EvalSpec):
 
 
 
-def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
+def step_keys(key, num_steps: int) -> np.ndarray:
+    """(T, 2, key) host array of each step's (policy key, step key): ``key, k_policy, k_step = split(key, 3)``
+    step after step, computed in one compiled scan instead of a dispatch per step."""
+    import jax
+
+    def body(k, _):
+        k, k_policy, k_step = jax.random.split(k, 3)
+        return k, jax.numpy.stack([k_policy, k_step])
+
+    return np.asarray(jax.jit(lambda k: jax.lax.scan(body, k, None, length=num_steps)[1])(key))
+
+
+def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
     """One closed-loop SUMO run; returns ``{"seed", "summary", "series"}`` (series: name -> (T,) array).
 
     ``progress`` (optional): a queue that receives ``(seed, steps done since the last message)``.
+    ``observer`` (optional): called after each step with ``(state before the step, action, info)``.
     """
     import jax
 
@@ -121,21 +134,24 @@ def run_seed(spec: EvalSpec, seed: int, progress=None) -> dict:
     with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
         params = twin.params
         obs, state = twin.reset(seed)
-        key = jax.random.PRNGKey(seed)
+        keys = step_keys(jax.random.PRNGKey(seed), twin.num_steps)
         rows, decision_s, step_s, merges, traj = [], [], [], [], []
         merge_fn = jax.jit(merge_stats)
         for t in range(twin.num_steps):
-            key, key_policy, key_step = jax.random.split(key, 3)
+            key_policy, key_step = keys[t]
             t0 = time.perf_counter()
             action = jax.block_until_ready(decide(key_policy, obs, state, params))
             t1 = time.perf_counter()
+            state_before = state
             obs, state, reward, done, info = twin.step(key_step, action)
-            rows.append({k: float(v) for k, v in jax.device_get(info["metrics"]).items()})
+            rows.append(info["metrics"])  # rollout.env_step_metrics, as floats
             t2 = time.perf_counter()
             if spec.trace:
                 merges.append(jax.device_get(merge_fn(params, info["sim_state"], info["events"])))
                 v = info["sim_state"].vehicles
                 traj.append(jax.device_get((v.x, v.v, v.lane, v.active)))
+            if observer is not None:
+                observer(state_before, action, info)
             decision_s.append(t1 - t0)
             step_s.append(t2 - t0)
             if progress is not None and (t + 1) % PROGRESS_EVERY == 0:

@@ -27,6 +27,7 @@ CASES = {  # name -> (policy, overrides, SUMO seed); development seeds (docs/see
     "random_baseline3_pr04": ("random", ("traffic.penetration_rate=0.4", "env.method=baseline3"), 13),
 }
 COMMON = ("traffic.max_vehicles=64",)
+SUMMARY_RTOL = 1e-12  # relative: float64 rounding of a ratio, nothing more
 TIMING = ("decision_ms", "step_ms", "wall_s")  # prefixes of what is measured, not computed
 
 
@@ -55,7 +56,9 @@ def test_per_seed_results_are_those_of_the_getter_code_path(name, tmp_path_facto
     assert got["series_keys"] == expected["series_keys"]
     for key, value in expected["summary"].items():  # readable first: which figure moved
         both_nan = isinstance(value, float) and np.isnan(value) and np.isnan(got["summary"][key])
-        assert both_nan or got["summary"][key] == value, key
+        # summary figures are ratios of the series' sums, which are exact below; the shared
+        # metrics.summarize_agents forms some in another order, so they may differ in the last bit
+        assert both_nan or got["summary"][key] == pytest.approx(value, rel=SUMMARY_RTOL, abs=0), key
     for key, value in expected["series_sums"].items():
         assert got["series_sums"][key] == value, key
     assert got["series_sha256"] == expected["series_sha256"]  # and every step of every series

@@ -110,6 +110,7 @@ randomize:
   driver_params: [accel, decel, tau, min_gap, lc_assertive, speed_factor]   # driver.* parameters to randomise
   driver_spread: 0.1   # relative half-width of the driver draws
   demand_spread: 0.0   # relative half-width of the mainline and ramp flow draws
+  penetration_rates: []   # [lo, hi]: draw the penetration rate from U(lo, hi) (empty: traffic's)
 surrogate:                  # the fast simulator's corrections to driver.* (SUMO always takes driver.*)
   params: []                # driver.* parameters the fast simulator scales (empty: none)
   scales: []                # one factor > 0 per entry of params

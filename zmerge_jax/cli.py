@@ -5,6 +5,7 @@
     zmerge eval --checkpoint runs/NAME [--pr 0.6] [--episodes N] [--json]
     zmerge sumo-eval [--checkpoint runs/NAME | --policy keep|rule] [--pr 0.6] [--seeds 5] [--json]   (SUMO twin)
     zmerge calibrate [--config configs/default.yaml] [--out results/calibration] [--write-config PATH]
+    zmerge reproduce --out results/reproduce [--quick] [--backend local|ray]   (every method x PR in SUMO)
 """
 from __future__ import annotations
 
@@ -71,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     from sumo_validate.cli import add_calibrate_parser, add_parser as add_sumo_eval  # SUMO is imported when it runs
     add_sumo_eval(sub)
     add_calibrate_parser(sub)
+    from zmerge_jax.apps.reproduce import add_parser as add_reproduce
+    add_reproduce(sub)
     return parser
 
 

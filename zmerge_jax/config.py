@@ -243,7 +243,8 @@ class RandomizeConfig:
     """Domain randomisation for training: each training environment draws its own parameters per episode.
 
     Every parameter named in ``driver_params`` is multiplied by U(1 - driver_spread, 1 + driver_spread), the
-    two demand flows by U(1 - demand_spread, 1 + demand_spread); evaluation always uses the nominal values.
+    two demand flows by U(1 - demand_spread, 1 + demand_spread), and with ``penetration_rates = [lo, hi]``
+    the penetration rate is drawn from U(lo, hi); evaluation always uses the nominal values.
     """
 
     enabled: bool = _f(False, doc="draw the parameters below per training environment and episode")
@@ -251,9 +252,13 @@ class RandomizeConfig:
                               doc="driver.* parameters to randomise")
     driver_spread: float = _f(0.1, 0.0, 0.9, doc="relative half-width of the driver draws")
     demand_spread: float = _f(0.0, 0.0, 0.9, doc="relative half-width of the mainline and ramp flow draws")
+    penetration_rates: tuple = _f((), doc="[lo, hi]: draw the penetration rate from U(lo, hi) (empty: traffic's)")
 
     def check(self, key: str) -> None:
         _check_driver_names(self.driver_params, f"{key}.driver_params")
+        r = self.penetration_rates
+        if r and not (len(r) == 2 and all(isinstance(v, (int, float)) for v in r) and 0.0 <= r[0] <= r[1] <= 1.0):
+            raise ConfigError(f"{key}.penetration_rates must be empty or [lo, hi] with 0 <= lo <= hi <= 1, got {list(r)}")
 
 
 def _driver_float_params() -> list:

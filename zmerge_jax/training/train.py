@@ -66,6 +66,9 @@ def randomize_params(cfg: Config, base: SimParams, key) -> SimParams:
     driver = base.driver.replace(**{name: getattr(base.driver, name) * u[i] for i, name in enumerate(r.driver_params)})
     f = jax.random.uniform(k_flow, (2,), minval=1.0 - r.demand_spread, maxval=1.0 + r.demand_spread)
     traffic = base.traffic.replace(mainline_flow=base.traffic.mainline_flow * f[0], ramp_flow=base.traffic.ramp_flow * f[1])
+    if r.penetration_rates:
+        lo, hi = r.penetration_rates
+        traffic = traffic.replace(penetration_rate=jax.random.uniform(jax.random.fold_in(k_flow, 1), (), minval=lo, maxval=hi))
     return base.replace(driver=driver, traffic=traffic)
 
 

@@ -1,0 +1,1 @@
+"""Commands that need the trainer and the SUMO twin together (``zmerge reproduce``)."""

@@ -9,9 +9,12 @@ For each configuration (default: the paper's and the fast one), in one process:
   and their FLOP rate (dense-layer multiply-adds of all forward and backward passes, counted from the
   layer sizes);
 - *reference*: a jitted float32 matrix product (``--matmul`` square) in the same process: the machine's
-  matrix-multiply rate; the ratio is the achieved share.
+  matrix-multiply rate; the ratio is the achieved share;
+- *training seeds* (``--seeds S`` > 1): S training runs as one compiled program (``jax.vmap`` of the chunk over
+  the seeds' states) against the same S runs one after the other, aggregate agent transitions/s of both and
+  their ratio (the choice of ``zmerge reproduce``, docs/reproduction.md).
 
-    python benchmarks/train_throughput.py [--configs configs/paper.yaml configs/fast.yaml] [--json]
+    python benchmarks/train_throughput.py [--configs configs/paper.yaml configs/fast.yaml] [--seeds 3] [--json]
 """
 from __future__ import annotations
 
@@ -85,6 +88,32 @@ def bench_config(path: str, overrides: list[str], warm_chunks: int, update_steps
                 update_gflops_per_s=flops * update_steps / dt_upd / 1e9)
 
 
+def bench_seeds(path: str, overrides: list[str], seeds: int, repeat: int) -> dict:
+    """``seeds`` training runs vmapped as one program against the same runs one after the other (same process)."""
+    cfg = load_config(path, overrides)
+    trainer = Trainer(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    states = [trainer.init(k) for k in keys]
+    init_v, chunk_v = jax.jit(jax.vmap(trainer._init)), jax.jit(jax.vmap(trainer._run_chunk))
+    batched = init_v(keys)
+    while min(int(s.buffer.size) for s in states) < cfg.train.learning_starts:  # fill the buffers, compile
+        states = [trainer.run_chunk(s)[0] for s in states]
+        batched, _ = chunk_v(batched)
+
+    def sequential(states):
+        out = [trainer.run_chunk(s) for s in states]
+        return [o[0] for o in out], [o[1] for o in out]
+
+    dt_seq, (_, series) = time_call(sequential, states, repeat=repeat)
+    seq_transitions = float(sum(np.sum(s["transitions"]) for s in series))
+    dt_vmap, (_, vseries) = time_call(chunk_v, batched, repeat=repeat)
+    vmap_transitions = float(np.sum(vseries["transitions"]))
+    seq_rate, vmap_rate = seq_transitions / dt_seq, vmap_transitions / dt_vmap
+    return dict(config=path, seeds=seeds, num_envs=cfg.train.num_envs, chunk_steps=cfg.train.chunk_steps,
+                sequential_transitions_per_s=seq_rate, vmapped_transitions_per_s=vmap_rate, ratio=vmap_rate / seq_rate,
+                sequential_chunk_s=dt_seq, vmapped_chunk_s=dt_vmap)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--configs", nargs="+", default=[str(ROOT / "configs" / "paper.yaml"),
@@ -95,11 +124,22 @@ def main(argv=None):
     parser.add_argument("--matmul", type=int, default=1024)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--host-devices", type=int, default=1)
+    parser.add_argument("--seeds", type=int, default=3, help="training seeds vmapped vs one after the other (1: skip)")
+    parser.add_argument("--no-single", action="store_true", help="only the training-seeds comparison")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     rate = matmul_rate(args.matmul, args.repeat)
-    rows = []
+    rows, seed_rows = [], []
     for path in args.configs:
+        if args.seeds > 1:
+            sr = bench_seeds(path, args.overrides, args.seeds, args.repeat)
+            seed_rows.append(sr)
+            if not args.json:
+                print(f"{Path(path).name}: {args.seeds} training seeds as one vmapped program "
+                      f"{sr['vmapped_transitions_per_s']:,.0f} agent transitions/s, one after the other "
+                      f"{sr['sequential_transitions_per_s']:,.0f}/s: ratio {sr['ratio']:.2f}")
+        if args.no_single:
+            continue
         row = bench_config(path, args.overrides, args.warm_chunks, args.update_steps, args.repeat)
         row["matmul_gflops_per_s"] = rate / 1e9
         row["matmul_share"] = row["update_gflops_per_s"] * 1e9 / rate
@@ -111,7 +151,7 @@ def main(argv=None):
                   f"gradient steps alone {row['gradient_steps_per_s']:.0f}/s = {row['update_gflops_per_s']:.1f} GFLOP/s "
                   f"= {100 * row['matmul_share']:.1f} % of the {rate / 1e9:.1f} GFLOP/s matmul rate")
     if args.json:
-        print(json.dumps(dict(machine=machine(), devices=len(jax.devices()), rows=rows), indent=2))
+        print(json.dumps(dict(machine=machine(), devices=len(jax.devices()), rows=rows, seeds=seed_rows), indent=2))
 
 
 if __name__ == "__main__":

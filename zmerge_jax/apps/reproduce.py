@@ -1,7 +1,7 @@
 """``zmerge reproduce``: the paper's evaluation in one command, every method x every PR scored in SUMO.
 
     zmerge reproduce --out results/reproduce [--methods zmerge,baseline1,baseline2,baseline3]
-        [--prs 0.05,0.1,0.2,0.4,0.6] [--train-seeds 2] [--sumo-seeds 3] [--first-sumo-seed 5001]
+        [--prs 0.05,0.1,0.2,0.4,0.6] [--train-seeds 3] [--sumo-seeds 3] [--first-sumo-seed 5001]
         [--duration 600] [--train-config configs/fast.yaml] [--backend local|ray] [--workers N] [--quick]
 
 1. *Train* every method x training seed in the fast simulator (``zmerge_jax.training.loop.run_training``;
@@ -86,7 +86,7 @@ TABLES = [
       ("step_ms_p50", "step p50", "{:.2f}"), ("step_ms_p90", "step p90", "{:.2f}")]),
 ]
 
-DEFAULTS = dict(methods=",".join(METHODS), prs="0.05,0.1,0.2,0.4,0.6", train_seeds=2, sumo_seeds=3, duration=600.0,
+DEFAULTS = dict(methods=",".join(METHODS), prs="0.05,0.1,0.2,0.4,0.6", train_seeds=3, sumo_seeds=3, duration=600.0,
                 train_config="configs/fast.yaml", train_steps=None, train_minutes=None, train_pr="range")
 QUICK = dict(methods=",".join(METHODS), prs="0.2,0.6", train_seeds=1, sumo_seeds=1, duration=60.0,
              train_config="configs/smoke.yaml", train_steps=600, train_minutes=None, train_pr="range")
@@ -113,6 +113,7 @@ class Plan:
     train_pr: str             # "range" or a fixed PR
     train_steps: int | None
     train_minutes: float | None
+    train_vmap: bool          # the training seeds of a method as one vmapped program
     backend: str
     workers: int
     quick: bool
@@ -202,7 +203,7 @@ def make_plan(args) -> Plan:
                 sumo_seeds=tuple(range(args.first_sumo_seed, args.first_sumo_seed + n)), duration=duration,
                 config=str(args.config), train_config=str(get("train_config")), overrides=tuple(args.overrides),
                 train_pr=train_pr, train_steps=get("train_steps"), train_minutes=get("train_minutes"),
-                backend=args.backend, workers=args.workers or max(1, min(os.cpu_count() or 1, 8)), quick=args.quick)
+                train_vmap=args.train_vmap, backend=args.backend, workers=args.workers or max(1, min(os.cpu_count() or 1, 8)), quick=args.quick)
 
 
 def _hash(obj) -> str:
@@ -319,6 +320,47 @@ def train_unit(cfg, run_dir: str, max_seconds: float | None) -> dict:
                 final_eval=summary["final_eval"])
 
 
+def train_seeds_vmapped(cfgs: list, run_dirs: list, max_seconds: float | None) -> list[dict]:
+    """Several training seeds of one method as one compiled program (``jax.vmap`` of the trainer's chunk over the
+    seeds' states); each seed's state is then saved into its run folder (``checkpoint.save``) and evaluated on the
+    evaluation roads, as ``run_training`` does. An interrupted group starts again (its seeds are one unit in flight)."""
+    import jax
+    import jax.numpy as jnp
+
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.loop import flat_summary
+    from zmerge_jax.training.train import Trainer
+
+    trainer = Trainer.for_config(cfgs[0])  # the seeds' configs differ in ``seed`` only, which no compiled code reads
+    t = cfgs[0].train
+    t0 = time.perf_counter()
+    ts = jax.jit(jax.vmap(trainer._init))(jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs]))
+    chunk = jax.jit(jax.vmap(trainer._run_chunk))
+    step, stopped_by = 0, "total_steps"
+    while step < cfgs[0].train.total_steps:
+        ts, _ = chunk(ts)
+        step = int(ts.step[0])
+        if max_seconds is not None and time.perf_counter() - t0 >= max_seconds and step < t.total_steps:
+            stopped_by = "time limit"
+            break
+    wall = time.perf_counter() - t0
+    out = []
+    for k, (cfg, run_dir) in enumerate(zip(cfgs, run_dirs)):
+        ts_k = jax.tree.map(lambda a: a[k], ts)
+        checkpoint.save(run_dir, cfg, ts_k)
+        series = jax.device_get(trainer.evaluate(ts_k.learner, jax.random.PRNGKey(t.eval_seed)))
+        out.append(dict(step=step, stopped_by=stopped_by, wall_s=wall, vmapped_seeds=len(cfgs),
+                        final_eval=flat_summary(series, t.eval_envs, t.eval_steps, cfg.sim.step_length)))
+    return out
+
+
+def train_job(cfgs: list, run_dirs: list, max_seconds: float | None) -> list[dict]:
+    """One training run, or several seeds of one method vmapped as one program."""
+    if len(cfgs) == 1:
+        return [train_unit(cfgs[0], run_dirs[0], max_seconds)]
+    return train_seeds_vmapped(cfgs, run_dirs, max_seconds)
+
+
 def _error_line(err: BaseException) -> str:
     text = str(err).strip()
     return f"{type(err).__name__}: {text.splitlines()[-1] if text else ''}"
@@ -337,30 +379,45 @@ def _run_sumo_unit(unit: Unit, out: Path, backend: str) -> tuple[dict | None, st
 
 
 def _train_all(units: list[Unit], plan: Plan, report) -> None:
+    """Training units one after the other (or as Ray tasks); with ``plan.train_vmap`` the pending seeds of a
+    method are one job."""
     max_s = None if plan.train_minutes is None else 60.0 * plan.train_minutes
+    if plan.train_vmap:
+        jobs = [[u for u in units if u.label == m] for m in plan.methods]
+        jobs = [j for j in jobs if j]
+    else:
+        jobs = [[u] for u in units]
+    args = lambda job: ([u.spec for u in job], [str(u.dir(plan.out)) for u in job], max_s)  # noqa: E731
+
+    def finish(job, results, error):
+        for i, u in enumerate(job):
+            report(u, None if error else results[i], error)
+
     if plan.backend == "ray":
         import ray
         ray.init(ignore_reinit_error=True, log_to_driver=False)
-        task = ray.remote(num_cpus=max(1, min(os.cpu_count() or 1, 2)))(train_unit)
-        pending = {task.remote(u.spec, str(u.dir(plan.out)), max_s): u for u in units}
+        task = ray.remote(num_cpus=max(1, min(os.cpu_count() or 1, 2)))(train_job)
+        pending = {task.remote(*args(job)): job for job in jobs}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
-            u = pending.pop(ready[0])
+            job = pending.pop(ready[0])
             try:
-                report(u, ray.get(ready[0]), None)
+                results = ray.get(ready[0])
             except Exception as err:
-                report(u, None, _error_line(err))
+                finish(job, None, _error_line(err))
+            else:
+                finish(job, results, None)
         return
-    for u in units:
+    for job in jobs:
         try:
-            result = train_unit(u.spec, str(u.dir(plan.out)), max_s)
+            results = train_job(*args(job))
         except KeyboardInterrupt:
             raise
         except Exception as err:
             traceback.print_exc(file=sys.stderr)
-            report(u, None, _error_line(err))
+            finish(job, None, _error_line(err))
         else:
-            report(u, result, None)
+            finish(job, results, None)
 
 
 def _score_all(units: list[Unit], plan: Plan, report) -> None:
@@ -401,7 +458,7 @@ def run(plan: Plan, show_progress: bool = True, on_unit=None) -> dict:
         u.dir(plan.out).mkdir(parents=True, exist_ok=True)
     cached = sum(_load_done(u, plan.out) for u in units)
     bar = tqdm(total=len(units), initial=cached, unit="unit", desc="reproduce", file=sys.stderr, disable=not show_progress)
-    say = bar.write if show_progress else (lambda m: print(m, file=sys.stderr))
+    say = (lambda m: bar.write(m, file=sys.stderr)) if show_progress else (lambda m: print(m, file=sys.stderr, flush=True))
     say(f"reproduce: {len(units)} units ({sum(u.kind == 'train' for u in units)} training, "
         f"{sum(u.kind == 'sumo' for u in units)} SUMO), {cached} already finished, in {plan.out}")
     by_name = {u.name: u for u in units}
@@ -598,6 +655,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--train-minutes", type=float, default=None, help="wall-clock limit per training run (default: none)")
     p.add_argument("--train-pr", default=None, help="'range': PR drawn per episode over the evaluated PRs (default), "
                                                     "or a fixed PR for training, e.g. 0.6")
+    p.add_argument("--train-vmap", action="store_true",
+                   help="train the seeds of a method as one vmapped program (default: one after the other, "
+                        "which measured faster on CPU: benchmarks/train_throughput.py)")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="local processes, or Ray tasks (RAY_ADDRESS)")
     p.add_argument("--workers", type=int, default=None, help="parallel SUMO units (default: CPU cores)")
     p.add_argument("--quick", action="store_true", help="a smoke-sized run in a few minutes (smoke training, PRs 0.2,0.6, "

@@ -1,0 +1,169 @@
+"""``zmerge reproduce --quick`` end to end with real SUMO: every cell, the figures, resuming, failures, bad input."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
+
+from tests.conftest import DEFAULT_CONFIG, ROOT  # noqa: E402
+from zmerge_jax.apps.reproduce import METHODS, REFERENCES  # noqa: E402
+from zmerge_jax.cli import main  # noqa: E402
+
+DURATION = "40"
+PRS = (0.2, 0.6)
+FIGURES = ("speed_over_time.png", "space_time.png", "acceleration_profiles.png", "queue_length.png", "decision_time.png")
+TIMING = ("wall_s", "decision_ms_p50", "decision_ms_p90", "step_ms_p50", "step_ms_p90")
+
+
+def quick_args(out) -> list[str]:
+    return ["reproduce", "--quick", "--out", str(out), "--config", str(DEFAULT_CONFIG), "--duration", DURATION,
+            "--train-config", str(ROOT / "configs" / "smoke.yaml"), "--no-progress"]
+
+
+def statuses(out) -> dict:
+    return {u["name"]: u["status"] for u in json.loads((out / "results.json").read_text())["units"]}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """The quick run interrupted (SIGINT) after its first unit, then finished by a rerun of the same command."""
+    out = tmp_path_factory.mktemp("reproduce") / "quick"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "zmerge_jax.cli", *quick_args(out)], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first = None
+    for line in proc.stderr:
+        if line.startswith("done   "):
+            first = line.split()[1].rstrip(":")
+            proc.send_signal(signal.SIGINT)
+            break
+    rest = proc.stderr.read()
+    rc_interrupted = proc.wait(timeout=300)
+    assert first is not None, rest
+    rc = main(quick_args(out))
+    return dict(out=out, first=first, rc_interrupted=rc_interrupted, rc=rc, stderr=rest)
+
+
+def test_an_interrupted_run_finishes_the_rest_on_rerun(quick_run):
+    assert quick_run["rc_interrupted"] == 130, quick_run["stderr"][-2000:]
+    assert "interrupted" in quick_run["stderr"]
+    st = statuses(quick_run["out"])
+    assert st[quick_run["first"]] == "cached"  # kept from the interrupted run, not redone
+    assert sum(s == "done" for s in st.values()) == len(st) - 1
+
+
+def test_quick_run_fills_every_cell_figure_and_unit(quick_run):
+    out = quick_run["out"]
+    assert quick_run["rc"] == 0
+    results = json.loads((out / "results.json").read_text())
+    units = results["units"]
+    assert len(units) == len(METHODS) + len(PRS) * (len(METHODS) + len(REFERENCES))
+    assert all(u["status"] in ("done", "cached") and u["result"] for u in units)
+    for label in METHODS + REFERENCES:
+        for pr in PRS:
+            cell = results["aggregate"][label][f"{pr:g}"]
+            for key in ("average_speed_mps", "ramp_success_rate_pct", "queue_accel_lane_mean", "decision_ms_p90"):
+                assert cell[key]["n"] == 1, (label, pr, key)
+    table = (out / "table.md").read_text()
+    assert table.count("(paper ") == len(METHODS) * len(PRS) * 3 and "n/a" not in table.split("---\n")[0]
+    assert "(paper 23.28 ± 0.78; Δ" in table  # Z-Merge's efficiency at PR 60
+    for name in FIGURES:
+        assert (out / name).stat().st_size > 10_000, name
+
+
+def test_a_rerun_skips_every_unit(quick_run, capsys):
+    out = quick_run["out"]
+    assert main(quick_args(out)) == 0
+    assert set(statuses(out).values()) == {"cached"}
+    assert "already finished" in capsys.readouterr().err
+
+
+def test_a_failing_unit_is_reported_and_every_other_cell_filled(quick_run, tmp_path, capsys):
+    out = tmp_path / "broken"
+    shutil.copytree(quick_run["out"], out)
+    train = next(p for p in (out / "units" / "train").iterdir() if p.name.startswith("baseline2-"))
+    for name in ("policy.msgpack", "checkpoint.msgpack"):
+        (train / name).write_bytes(b"not a checkpoint")
+    scored = [p for p in (out / "units" / "sumo").iterdir() if p.name.startswith("baseline2-")]
+    for p in scored:
+        (p / "unit.json").unlink()
+    assert main(quick_args(out)) == 1
+    results = json.loads((out / "results.json").read_text())
+    assert sorted(f["name"] for f in results["failed"]) == sorted(p.name for p in scored)
+    assert all("checkpoint" in f["error"] for f in results["failed"])
+    table = (out / "table.md").read_text()
+    assert table.count("FAILED") == len(scored) and "not a readable zmerge checkpoint" in table
+    for label in set(METHODS + REFERENCES) - {"baseline2"}:
+        assert set(results["aggregate"][label]) == {f"{pr:g}" for pr in PRS}
+    assert "baseline2" not in results["aggregate"]
+
+
+def test_the_hv_row_equals_a_plain_sumo_eval(quick_run, tmp_path):
+    pr = PRS[-1]
+    unit = next(u for u in json.loads((quick_run["out"] / "results.json").read_text())["units"]
+                if u["label"] == "hv" and u["pr"] == pr)
+    out = tmp_path / "hv"
+    assert main(["sumo-eval", "--policy", "keep", "--set", "env.method=hv", "--pr", str(pr), "--config",
+                 str(DEFAULT_CONFIG), "--seeds", "1", "--first-seed", str(unit["sumo_seed"]), "--duration", DURATION,
+                 "--out", str(out), "--no-progress"]) == 0
+    plain = json.loads((out / "results.json").read_text())["per_seed"][0]
+    common = sorted(set(plain) & set(unit["result"]) - set(TIMING))
+    assert len(common) > 20
+    assert {k: plain[k] for k in common} == {k: unit["result"][k] for k in common}
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--methods", "zmerge,baseline9"], "--methods: unknown method 'baseline9'; allowed: zmerge, baseline1"),
+    (["--prs", "0.2,0"], "--prs: penetration rate 0.0 is outside (0, 1]"),
+    (["--prs", "1.2"], "--prs: penetration rate 1.2 is outside (0, 1]"),
+    (["--train-seeds", "0"], "--train-seeds must be at least 1"),
+    (["--sumo-seeds", "0"], "--sumo-seeds must be at least 1"),
+    (["--duration", "300"], "--duration 300 s is too short for the figures"),
+])
+def test_bad_input_stops_before_any_work(flags, message, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(["reproduce", "--out", str(out), *flags]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_sumo_missing_names_the_extra(tmp_path):
+    """libsumo made unimportable in a fresh interpreter: the command says which extra to install."""
+    code = ("import sys; sys.modules['libsumo'] = None; from zmerge_jax.cli import main; "
+            f"sys.exit(main(['reproduce', '--quick', '--out', {str(tmp_path / 'never')!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "pip install -e '.[sumo]'" in proc.stderr
+
+
+def test_vmapped_training_seeds_equal_their_runs_one_by_one(tmp_path):
+    """Two seeds trained as one vmapped program: each seed's saved state is its own run's (jit, no vmap)."""
+    import jax
+    import numpy as np
+
+    from zmerge_jax.apps.reproduce import train_seeds_vmapped
+    from zmerge_jax.config import load_config
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.train import Trainer
+
+    short = ["train.total_steps=200", "train.learning_starts=100", "train.eval_steps=20", "train.eval_envs=2"]
+    cfgs = [load_config(ROOT / "configs" / "smoke.yaml", short + [f"seed={s}"]) for s in (0, 1)]
+    dirs = [tmp_path / "s0", tmp_path / "s1"]
+    results = train_seeds_vmapped(cfgs, dirs, None)
+    assert [r["step"] for r in results] == [200, 200]
+    trainer = Trainer.for_config(cfgs[0])
+    for cfg, d in zip(cfgs, dirs):
+        ts = trainer.init(jax.random.PRNGKey(cfg.seed))
+        while int(ts.step) < cfg.train.total_steps:
+            ts, _ = trainer.run_chunk(ts)
+        _, saved = checkpoint.restore(d, ts)
+        assert int(saved.buffer.size) == int(ts.buffer.size) > cfg.train.learning_starts
+        for a, b in zip(jax.tree.leaves(saved.learner), jax.tree.leaves(jax.device_get(ts.learner))):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

@@ -143,27 +143,23 @@ def test_sumo_missing_names_the_extra(tmp_path):
     assert "pip install -e '.[sumo]'" in proc.stderr
 
 
-def test_vmapped_training_seeds_equal_their_runs_one_by_one(tmp_path):
-    """Two seeds trained as one vmapped program: each seed's saved state is its own run's (jit, no vmap)."""
+
+def test_training_draws_the_penetration_rate_per_environment_within_the_range():
+    """``randomize.penetration_rates`` (``--train-pr range``): each draw in [lo, hi], the driver left nominal."""
     import jax
     import numpy as np
 
-    from zmerge_jax.apps.reproduce import train_seeds_vmapped
-    from zmerge_jax.config import load_config
-    from zmerge_jax.training import checkpoint
-    from zmerge_jax.training.train import Trainer
+    from zmerge_jax.config import ConfigError, load_config
+    from zmerge_jax.env import MergeEnv
+    from zmerge_jax.training.train import randomize_params
 
-    short = ["train.total_steps=200", "train.learning_starts=100", "train.eval_steps=20", "train.eval_envs=2"]
-    cfgs = [load_config(ROOT / "configs" / "smoke.yaml", short + [f"seed={s}"]) for s in (0, 1)]
-    dirs = [tmp_path / "s0", tmp_path / "s1"]
-    results = train_seeds_vmapped(cfgs, dirs, None)
-    assert [r["step"] for r in results] == [200, 200]
-    trainer = Trainer.for_config(cfgs[0])
-    for cfg, d in zip(cfgs, dirs):
-        ts = trainer.init(jax.random.PRNGKey(cfg.seed))
-        while int(ts.step) < cfg.train.total_steps:
-            ts, _ = trainer.run_chunk(ts)
-        _, saved = checkpoint.restore(d, ts)
-        assert int(saved.buffer.size) == int(ts.buffer.size) > cfg.train.learning_starts
-        for a, b in zip(jax.tree.leaves(saved.learner), jax.tree.leaves(jax.device_get(ts.learner))):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    cfg = load_config(DEFAULT_CONFIG, ["randomize.enabled=true", "randomize.driver_spread=0.0",
+                                       "randomize.penetration_rates=[0.05,0.6]"])
+    _, base = MergeEnv.from_config(cfg)
+    drawn = jax.vmap(lambda k: randomize_params(cfg, base, k))(jax.random.split(jax.random.PRNGKey(0), 64))
+    pr = np.asarray(drawn.traffic.penetration_rate)
+    assert pr.shape == (64,) and pr.min() >= 0.05 and pr.max() <= 0.6 and pr.max() - pr.min() > 0.3
+    np.testing.assert_array_equal(np.asarray(drawn.driver.tau), float(base.driver.tau))
+    for bad in ("[0.6,0.05]", "[0.1]", "[0.1,1.5]"):
+        with pytest.raises(ConfigError, match="randomize.penetration_rates must be empty or"):
+            load_config(DEFAULT_CONFIG, [f"randomize.penetration_rates={bad}"])

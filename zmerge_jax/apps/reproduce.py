@@ -49,6 +49,7 @@ UNIT_VERSION = 1                        # part of every unit's hash: change when
 DONE_FILE = "unit.json"
 PROFILE_TIMES = (200.0, 290.0, 360.0)   # s: vehicles injected near these times (the paper's comfort figure)
 PROFILE_WINDOW = 5.0                    # s either side of each profile time
+TRAIN_TASK_CPUS = 2                     # CPUs a Ray training task asks for (XLA uses every core it is given)
 MIN_DURATION = 400.0                    # s: the 360 s profiles need the vehicles to have passed the segment
 FIGURE_PR = 0.6                         # the PR of the time-series figures (the paper's), or the nearest evaluated
 
@@ -113,7 +114,6 @@ class Plan:
     train_pr: str             # "range" or a fixed PR
     train_steps: int | None
     train_minutes: float | None
-    train_vmap: bool          # the training seeds of a method as one vmapped program
     backend: str
     workers: int
     quick: bool
@@ -203,7 +203,7 @@ def make_plan(args) -> Plan:
                 sumo_seeds=tuple(range(args.first_sumo_seed, args.first_sumo_seed + n)), duration=duration,
                 config=str(args.config), train_config=str(get("train_config")), overrides=tuple(args.overrides),
                 train_pr=train_pr, train_steps=get("train_steps"), train_minutes=get("train_minutes"),
-                train_vmap=args.train_vmap, backend=args.backend, workers=args.workers or max(1, min(os.cpu_count() or 1, 8)), quick=args.quick)
+                backend=args.backend, workers=args.workers or max(1, min(os.cpu_count() or 1, 8)), quick=args.quick)
 
 
 def _hash(obj) -> str:
@@ -320,47 +320,6 @@ def train_unit(cfg, run_dir: str, max_seconds: float | None) -> dict:
                 final_eval=summary["final_eval"])
 
 
-def train_seeds_vmapped(cfgs: list, run_dirs: list, max_seconds: float | None) -> list[dict]:
-    """Several training seeds of one method as one compiled program (``jax.vmap`` of the trainer's chunk over the
-    seeds' states); each seed's state is then saved into its run folder (``checkpoint.save``) and evaluated on the
-    evaluation roads, as ``run_training`` does. An interrupted group starts again (its seeds are one unit in flight)."""
-    import jax
-    import jax.numpy as jnp
-
-    from zmerge_jax.training import checkpoint
-    from zmerge_jax.training.loop import flat_summary
-    from zmerge_jax.training.train import Trainer
-
-    trainer = Trainer.for_config(cfgs[0])  # the seeds' configs differ in ``seed`` only, which no compiled code reads
-    t = cfgs[0].train
-    t0 = time.perf_counter()
-    ts = jax.jit(jax.vmap(trainer._init))(jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs]))
-    chunk = jax.jit(jax.vmap(trainer._run_chunk))
-    step, stopped_by = 0, "total_steps"
-    while step < cfgs[0].train.total_steps:
-        ts, _ = chunk(ts)
-        step = int(ts.step[0])
-        if max_seconds is not None and time.perf_counter() - t0 >= max_seconds and step < t.total_steps:
-            stopped_by = "time limit"
-            break
-    wall = time.perf_counter() - t0
-    out = []
-    for k, (cfg, run_dir) in enumerate(zip(cfgs, run_dirs)):
-        ts_k = jax.tree.map(lambda a: a[k], ts)
-        checkpoint.save(run_dir, cfg, ts_k)
-        series = jax.device_get(trainer.evaluate(ts_k.learner, jax.random.PRNGKey(t.eval_seed)))
-        out.append(dict(step=step, stopped_by=stopped_by, wall_s=wall, vmapped_seeds=len(cfgs),
-                        final_eval=flat_summary(series, t.eval_envs, t.eval_steps, cfg.sim.step_length)))
-    return out
-
-
-def train_job(cfgs: list, run_dirs: list, max_seconds: float | None) -> list[dict]:
-    """One training run, or several seeds of one method vmapped as one program."""
-    if len(cfgs) == 1:
-        return [train_unit(cfgs[0], run_dirs[0], max_seconds)]
-    return train_seeds_vmapped(cfgs, run_dirs, max_seconds)
-
-
 def _error_line(err: BaseException) -> str:
     text = str(err).strip()
     return f"{type(err).__name__}: {text.splitlines()[-1] if text else ''}"
@@ -379,45 +338,34 @@ def _run_sumo_unit(unit: Unit, out: Path, backend: str) -> tuple[dict | None, st
 
 
 def _train_all(units: list[Unit], plan: Plan, report) -> None:
-    """Training units one after the other (or as Ray tasks); with ``plan.train_vmap`` the pending seeds of a
-    method are one job."""
+    """Training units one after the other in this process, or as Ray tasks. (One after the other: several seeds
+    as one vmapped program measured 0.37x as fast on CPU, benchmarks/train_throughput.py --seeds.)"""
     max_s = None if plan.train_minutes is None else 60.0 * plan.train_minutes
-    if plan.train_vmap:
-        jobs = [[u for u in units if u.label == m] for m in plan.methods]
-        jobs = [j for j in jobs if j]
-    else:
-        jobs = [[u] for u in units]
-    args = lambda job: ([u.spec for u in job], [str(u.dir(plan.out)) for u in job], max_s)  # noqa: E731
-
-    def finish(job, results, error):
-        for i, u in enumerate(job):
-            report(u, None if error else results[i], error)
-
     if plan.backend == "ray":
         import ray
         ray.init(ignore_reinit_error=True, log_to_driver=False)
-        task = ray.remote(num_cpus=max(1, min(os.cpu_count() or 1, 2)))(train_job)
-        pending = {task.remote(*args(job)): job for job in jobs}
+        task = ray.remote(num_cpus=TRAIN_TASK_CPUS)(train_unit)
+        pending = {task.remote(u.spec, str(u.dir(plan.out)), max_s): u for u in units}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
-            job = pending.pop(ready[0])
+            u = pending.pop(ready[0])
             try:
-                results = ray.get(ready[0])
-            except Exception as err:
-                finish(job, None, _error_line(err))
+                result = ray.get(ready[0])
+            except Exception as err:  # a task that raised or whose worker died
+                report(u, None, _error_line(err))
             else:
-                finish(job, results, None)
+                report(u, result, None)
         return
-    for job in jobs:
+    for u in units:
         try:
-            results = train_job(*args(job))
+            result = train_unit(u.spec, str(u.dir(plan.out)), max_s)
         except KeyboardInterrupt:
             raise
         except Exception as err:
             traceback.print_exc(file=sys.stderr)
-            finish(job, None, _error_line(err))
+            report(u, None, _error_line(err))
         else:
-            finish(job, results, None)
+            report(u, result, None)
 
 
 def _score_all(units: list[Unit], plan: Plan, report) -> None:
@@ -655,9 +603,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--train-minutes", type=float, default=None, help="wall-clock limit per training run (default: none)")
     p.add_argument("--train-pr", default=None, help="'range': PR drawn per episode over the evaluated PRs (default), "
                                                     "or a fixed PR for training, e.g. 0.6")
-    p.add_argument("--train-vmap", action="store_true",
-                   help="train the seeds of a method as one vmapped program (default: one after the other, "
-                        "which measured faster on CPU: benchmarks/train_throughput.py)")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="local processes, or Ray tasks (RAY_ADDRESS)")
     p.add_argument("--workers", type=int, default=None, help="parallel SUMO units (default: CPU cores)")
     p.add_argument("--quick", action="store_true", help="a smoke-sized run in a few minutes (smoke training, PRs 0.2,0.6, "

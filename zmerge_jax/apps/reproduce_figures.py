@@ -68,7 +68,9 @@ def speed_over_time(plan, units, step_length: float, path: Path) -> Path:
         if not curves:
             continue
         n = min(len(c) for c in curves)
-        mean = np.nanmean(np.stack([c[:n] for c in curves]), axis=0)
+        stack = np.stack([c[:n] for c in curves])
+        runs = np.isfinite(stack).sum(axis=0)  # a run with no vehicle on the segment at a step has no speed there
+        mean = np.divide(np.nansum(stack, axis=0), runs, out=np.full(n, np.nan), where=runs > 0)
         smooth = np.convolve(np.nan_to_num(mean), np.ones(w) / w, mode="valid")
         t = (np.arange(len(smooth)) + w - 1) * step_length
         ax.plot(t, smooth, color=COLORS[label], label=f"{LABELS[label]} ({len(curves)} runs)",

@@ -396,7 +396,7 @@ def _score_all(units: list[Unit], plan: Plan, report) -> None:
         report(u, result, error)
 
 
-def run(plan: Plan, show_progress: bool = True, on_unit=None) -> dict:
+def run(plan: Plan, show_progress: bool = True) -> dict:
     """Every unit not yet finished, then ``results.json``, ``table.md`` and the figures; returns results."""
     from tqdm import tqdm
 
@@ -423,8 +423,6 @@ def run(plan: Plan, show_progress: bool = True, on_unit=None) -> dict:
             u.status, u.error = "failed", error
             say(f"FAILED {u.name}: {error}")
         bar.update(1)
-        if on_unit is not None:
-            on_unit(u)
 
     interrupted = False
     try:

@@ -17,6 +17,7 @@ from zmerge_jax.apps.reproduce import METHODS, REFERENCES  # noqa: E402
 from zmerge_jax.cli import main  # noqa: E402
 
 DURATION = "40"
+FIRST_SEED = "401"  # development SUMO seeds (docs/seeds.md): 5001 and up are for reported results
 PRS = (0.2, 0.6)
 FIGURES = ("speed_over_time.png", "space_time.png", "acceleration_profiles.png", "queue_length.png", "decision_time.png")
 TIMING = ("wall_s", "decision_ms_p50", "decision_ms_p90", "step_ms_p50", "step_ms_p90")
@@ -24,7 +25,7 @@ TIMING = ("wall_s", "decision_ms_p50", "decision_ms_p90", "step_ms_p50", "step_m
 
 def quick_args(out) -> list[str]:
     return ["reproduce", "--quick", "--out", str(out), "--config", str(DEFAULT_CONFIG), "--duration", DURATION,
-            "--train-config", str(ROOT / "configs" / "smoke.yaml"), "--no-progress"]
+            "--first-sumo-seed", FIRST_SEED, "--train-config", str(ROOT / "configs" / "smoke.yaml"), "--no-progress"]
 
 
 def statuses(out) -> dict:

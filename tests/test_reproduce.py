@@ -20,6 +20,7 @@ DURATION = "40"
 FIRST_SEED = "401"  # development SUMO seeds (docs/seeds.md): 5001 and up are for reported results
 PRS = (0.2, 0.6)
 FIGURES = ("speed_over_time.png", "space_time.png", "acceleration_profiles.png", "queue_length.png", "decision_time.png")
+pytestmark = pytest.mark.xdist_group("reproduce_quick")  # one worker runs the quick run once (make test: -n 2)
 TIMING = ("wall_s", "decision_ms_p50", "decision_ms_p90", "step_ms_p50", "step_ms_p90")
 
 

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import queue
+import signal
 import sys
 import threading
 import time
@@ -368,7 +369,7 @@ def _train_all(units: list[Unit], plan: Plan, report) -> None:
             report(u, result, None)
 
 
-def _score_all(units: list[Unit], plan: Plan, report) -> None:
+def _score_all(units: list[Unit], plan: Plan, report, stop: threading.Event | None = None) -> None:
     """SUMO units on ``plan.workers`` threads, each running one unit at a time (one SUMO process each)."""
     todo, done = queue.Queue(), queue.Queue()
     for u in units:
@@ -392,7 +393,8 @@ def _score_all(units: list[Unit], plan: Plan, report) -> None:
                 u, result, error = done.get(timeout=0.5)  # a timeout, so that Ctrl-C reaches this thread
                 break
             except queue.Empty:
-                continue
+                if stop is not None and stop.is_set():
+                    raise KeyboardInterrupt from None
         report(u, result, error)
 
 
@@ -410,6 +412,16 @@ def run(plan: Plan, show_progress: bool = True) -> dict:
     say(f"reproduce: {len(units)} units ({sum(u.kind == 'train' for u in units)} training, "
         f"{sum(u.kind == 'sumo' for u in units)} SUMO), {cached} already finished, in {plan.out}")
     by_name = {u.name: u for u in units}
+    # Ctrl-C: a KeyboardInterrupt at once where Python can raise it, and a flag checked after every unit, for the
+    # interrupt that lands in compiled code and is swallowed there (the unit in flight then finishes first)
+    stop = threading.Event()
+
+    def on_sigint(signum, frame):
+        stop.set()
+        raise KeyboardInterrupt
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_handler = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
 
     def report(u: Unit, result, error):
         if error is None:
@@ -423,6 +435,8 @@ def run(plan: Plan, show_progress: bool = True) -> dict:
             u.status, u.error = "failed", error
             say(f"FAILED {u.name}: {error}")
         bar.update(1)
+        if stop.is_set():
+            raise KeyboardInterrupt
 
     interrupted = False
     try:
@@ -437,12 +451,14 @@ def run(plan: Plan, show_progress: bool = True) -> dict:
                 report(u, None, f"its training unit {dep.name} failed")
             else:
                 todo_sumo.append(u)
-        _score_all(todo_sumo, plan, report)
+        _score_all(todo_sumo, plan, report, stop)
     except KeyboardInterrupt:
         interrupted = True
         say("interrupted: the units in flight are lost, every finished unit is kept; rerun the same command to continue")
     finally:
         bar.close()
+        if main_thread:
+            signal.signal(signal.SIGINT, old_handler)
     results = collect(plan, units, time.perf_counter() - t0, interrupted)
     if not interrupted:
         results["files"] = write_reports(plan, units, results)

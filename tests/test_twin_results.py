@@ -58,7 +58,10 @@ def test_per_seed_results_are_those_of_the_getter_code_path(name, tmp_path_facto
         both_nan = isinstance(value, float) and np.isnan(value) and np.isnan(got["summary"][key])
         # summary figures are ratios of the series' sums, which are exact below; the shared
         # metrics.summarize_agents forms some in another order, so they may differ in the last bit
-        assert both_nan or got["summary"][key] == pytest.approx(value, rel=SUMMARY_RTOL, abs=0), key
+        if isinstance(value, float) and not both_nan:
+            assert got["summary"][key] == pytest.approx(value, rel=SUMMARY_RTOL, abs=0), key
+        else:
+            assert both_nan or got["summary"][key] == value, key
     for key, value in expected["series_sums"].items():
         assert got["series_sums"][key] == value, key
     assert got["series_sha256"] == expected["series_sha256"]  # and every step of every series

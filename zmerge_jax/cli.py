@@ -6,6 +6,7 @@
     zmerge sumo-eval [--checkpoint runs/NAME | --policy keep|rule] [--pr 0.6] [--seeds 5] [--json]   (SUMO twin)
     zmerge calibrate [--config configs/default.yaml] [--out results/calibration] [--write-config PATH]
     zmerge render [--checkpoint runs/NAME | --policy rule] [--sumo] [--from S --to S] [--out merge.gif|.mp4|.html]
+    zmerge reproduce --out results/reproduce [--quick] [--backend local|ray]   (every method x PR in SUMO)
 """
 from __future__ import annotations
 
@@ -75,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_calibrate_parser(sub)
     from zmerge_jax.apps.render import add_parser as add_render
     add_render(sub)
+    from zmerge_jax.apps.reproduce import add_parser as add_reproduce
+    add_reproduce(sub)
     return parser
 
 

@@ -2,7 +2,8 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
-STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+# constraints.txt pins the jax/jaxlib/flax/optax/chex the tests ran on; a change to it or to pyproject.toml reinstalls
+STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
 DEMO_ENVS  ?= 256
 DEMO_STEPS ?= 3000
 DEMO_MINUTES ?= 10
@@ -16,8 +17,8 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 
-$(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install --quiet -e ".[dev,sumo,pettingzoo]"
+$(STAMP): pyproject.toml constraints.txt | $(PY)
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev,sumo,pettingzoo]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from zmerge_jax.actions import HybridAction
+from zmerge_jax.actions import HybridAction, check_kinds
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.env import EnvState, MergeEnv
@@ -158,6 +158,7 @@ class SumoMergeEnv:
         if not self._running:
             raise TwinError("call reset() before step()")
         state = self.state
+        check_kinds(action.kind, state.agents)  # _act is jitted, where a kind outside 0..4 could not raise
         control, min_gap, kind, invalid = self._act(self.params, state, action)
         self._apply(np.asarray(state.agents), jax.device_get(control), np.asarray(min_gap))
         ids_before = list(self._vid)

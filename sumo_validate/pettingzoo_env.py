@@ -43,7 +43,7 @@ def parallel_env(cfg: Config, settings: SumoSettings = SumoSettings(), duration:
     import jax
     import jax.numpy as jnp
 
-    from zmerge_jax.actions import HybridAction
+    from zmerge_jax.actions import HybridAction, check_kinds
     from sumo_validate.env import SumoMergeEnv
 
     ParallelEnv, spaces = _import_pettingzoo()
@@ -95,6 +95,7 @@ def parallel_env(cfg: Config, settings: SumoSettings = SumoSettings(), duration:
             kind, accel, gap = np.full(n, KEEP, np.int32), np.zeros(n, np.float32), np.full(n, limits.gap_min, np.float32)
             slot = {vid: i for i, vid in enumerate(self.twin.vehicle_ids) if vid is not None}
             for agent, (k, params) in actions.items():
+                check_kinds(k, where=f"the action kind of agent {agent!r}")
                 if agent in slot:
                     kind[slot[agent]], accel[slot[agent]], gap[slot[agent]] = int(k), params[0], params[1]
             before = list(self.agents)

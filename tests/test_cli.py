@@ -21,11 +21,17 @@ def test_simulate_json_and_plots(tmp_path, capsys):
 
 
 def test_simulate_table_and_bad_arguments(capsys):
-    rc = main(["simulate", "--config", str(DEFAULT_CONFIG), "--envs", "1", "--steps", "20", "--no-progress",
-               "--set", "traffic.max_vehicles=32"])
+    """The table (labels from the config's thresholds), the slot-starvation warning at 8 slots, bad arguments."""
+    rc = main(["simulate", "--config", str(DEFAULT_CONFIG), "--envs", "1", "--steps", "200", "--no-progress",
+               "--set", "traffic.max_vehicles=8", "--set", "metrics.comfort_accel=1.3"])
     assert rc == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "average speed" in out and "ramp success rate" in out
+    assert "|a| mean; > 1.3; > 2.12" in out and "1.47" not in out
+    starved = int(next(line for line in out.splitlines() if line.startswith("slot-starved insertions")).split()[2])
+    assert starved > 0  # 8 slots cannot hold 8100 veh/h on a 320 m road
+    assert f"warning: {starved} insertions found every vehicle slot taken (traffic.max_vehicles = 8)" in captured.err
     import pytest
     with pytest.raises(SystemExit):
         main(["simulate", "--envs", "0"])
@@ -41,4 +47,15 @@ def test_simulate_with_a_reference_policy(capsys):
     assert summary["agent_steps"] > 0
     assert set(summary["reward_terms_per_agent_step"]) == {"efficiency", "safety", "comfort", "queue", "deadlock",
                                                            "lane_change"}
-    assert summary["invalid_action_share_pct"] >= 0.0
+    # random lane changes under baseline1: some find no lane on that side or an occupied spot, not all
+    assert 0.0 < summary["invalid_action_share_pct"] < 100.0
+    assert summary["slot_starved"] == 0
+
+
+def test_help_keeps_the_usage_lines(capsys):
+    import pytest
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    lines = capsys.readouterr().out.splitlines()
+    for command in ("simulate", "train", "eval", "sumo-eval", "calibrate"):
+        assert any(line.strip().startswith(f"zmerge {command} ") for line in lines), command

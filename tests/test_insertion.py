@@ -55,3 +55,29 @@ def test_poisson_arrivals_equal_jax_random_poisson():
         ours = jax.jit(jax.vmap(poisson, in_axes=(0, None)))(keys, lam)
         ref = jax.vmap(lambda k: jax.random.poisson(k, lam, lam.shape).astype(jnp.int32))(keys)
         np.testing.assert_array_equal(np.asarray(ours), np.asarray(ref))
+
+
+def test_slot_starved_arrivals_are_counted(small, quiet_params):
+    """With every slot taken, a lane whose waiting vehicle fits on the road counts one slot-starved insertion
+    per step; with one slot free the first such lane (the ramp) inserts and the two others are starved."""
+    from zmerge_jax.metrics import slot_starved_warning, step_metrics, summarize
+    sim, params, step = small
+    n = sim.num_slots
+    # n vehicles on the mainline, 15 m apart from x = 80 m: the lane starts (x = 0, ramp at 100 m) are clear.
+    lanes = np.arange(n) % 2 + 1
+    x = 80.0 + 15.0 * (np.arange(n) // 2)
+    for vehicles, expect_starved, expect_inserted in ((n, 3, 0), (n - 1, 2, 1)):
+        state = sim.state_from_arrays(quiet_params, x[:vehicles], np.full(vehicles, 20.0), lanes[:vehicles])
+        state = state.replace(backlog=jnp.ones((3,), jnp.int32))
+        new, events = step(jax.random.PRNGKey(0), state, quiet_params)
+        assert int(np.sum(np.asarray(events.collided))) == 0 and int(np.sum(np.asarray(events.exited))) == 0
+        assert int(new.counters.slot_starved) == expect_starved
+        assert int(np.sum(np.asarray(events.inserted))) == expect_inserted
+        assert np.asarray(new.backlog).tolist() == ([1, 1, 1] if expect_inserted == 0 else [0, 1, 1])
+        m = step_metrics(quiet_params, state, new, events, sim.num_lanes)
+        assert int(m["count_slot_starved"]) == expect_starved
+        summary = summarize({k: np.asarray(v)[None] for k, v in m.items()}, 1, 1, 0.1)
+        assert summary["slot_starved"] == expect_starved
+    assert "traffic.max_vehicles = 32" in slot_starved_warning(3.0, 32)
+    assert slot_starved_warning(0.0, 32) is None
+

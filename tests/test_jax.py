@@ -77,8 +77,11 @@ def test_neighbours_match_brute_force():
 def test_unrolled_threefry_gives_the_same_bits():
     """zmerge_jax._cpu_rng swaps the CPU lowering of Threefry for the fused one: the bits must not change."""
     from zmerge_jax import _cpu_rng
+    assert _cpu_rng.UNROLLED_THREEFRY, (
+        f"the fused CPU Threefry is not registered on JAX {jax.__version__}: either this JAX is not in "
+        f"_cpu_rng.TESTED_JAX {_cpu_rng.TESTED_JAX} or its private lowering moved; check it (this test) and update "
+        f"TESTED_JAX with constraints.txt")
     from jax._src.random import threefry2x32 as tf
-    assert _cpu_rng.UNROLLED_THREEFRY
     k1, k2 = np.uint32(0x12345678), np.uint32(0x9ABCDEF0)
     x1 = jnp.arange(257, dtype=jnp.uint32)
     x2 = x1 * np.uint32(2654435761)
@@ -87,6 +90,24 @@ def test_unrolled_threefry_gives_the_same_bits():
                                                              a, b))(x1, x2)
     np.testing.assert_array_equal(np.asarray(rolled[0]), np.asarray(registered[0]))
     np.testing.assert_array_equal(np.asarray(rolled[1]), np.asarray(registered[1]))
+
+
+def test_unrolled_threefry_is_guarded_by_jax_version():
+    """_cpu_rng patches JAX's internals only on the minor versions it was checked on (and not when opted out)."""
+    from zmerge_jax import _cpu_rng
+    assert _cpu_rng.jax_minor("0.10.2") == (0, 10) and _cpu_rng.jax_minor("0.11.0rc1") == (0, 11)
+    assert _cpu_rng.jax_minor("0.10.3.dev20270101") == (0, 10)
+    assert _cpu_rng.jax_minor(jax.__version__) in _cpu_rng.TESTED_JAX, (
+        f"JAX {jax.__version__} is not among the versions tested with the private Threefry lowering; pin it in "
+        f"constraints.txt or check _cpu_rng against it")
+    import pytest
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jax, "__version__", "0.99.0")
+        with pytest.warns(RuntimeWarning, match="not one the fused CPU Threefry was checked on"):
+            assert not _cpu_rng.use_unrolled_threefry_on_cpu()
+        mp.setenv(_cpu_rng.OPT_OUT_ENV, "1")
+        mp.setattr(jax, "__version__", "0.10.2")
+        assert not _cpu_rng.use_unrolled_threefry_on_cpu()
 
 
 def test_flat_gathers_and_scatters_equal_plain_indexing_under_vmap():

@@ -10,6 +10,11 @@ An action per slot is a discrete ``kind`` (``methods.LEFT`` .. ``KEEP``) with th
 - gap(g): the vehicle's IDM minimum gap s0 becomes g and stays until changed; IDM drives.
 - keep: IDM with the current gap setting, no lane change.
 
+A kind outside 0..4 is refused where it enters: ``check_kinds`` raises a ``ValueError`` naming the range for
+concrete arrays (``MergeEnv.act``/``step`` called outside ``jit``, the SUMO twin's ``step``, the PettingZoo
+face); inside ``jit``, where values cannot be checked without a host round trip, the profiler counts it as
+``not_allowed`` and replaces it by keep (never by a neighbouring kind).
+
 The profiler replaces an invalid action by keep and says why (``PROFILER_REASONS``): the method does not
 allow it; there is no lane on that side at the vehicle's position (including the ramp before the merging
 point); a mainline vehicle would move onto the acceleration lane; the target spot is occupied (the
@@ -29,10 +34,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from zmerge_jax.dynamics.gather import take
 from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours
-from zmerge_jax.methods import ACCELERATE, GAP, KEEP, LEFT, RIGHT, MethodSpec
+from zmerge_jax.methods import ACCELERATE, ACTION_NAMES, GAP, KEEP, LEFT, NUM_ACTIONS, RIGHT, MethodSpec
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
 
@@ -51,6 +57,23 @@ class AgentLimits(NamedTuple):
     gap_min: float
     gap_max: float
     shield: bool = False  # the safety shield (module docstring)
+
+
+def check_kinds(kind, agents=None, where: str = "action.kind") -> None:
+    """Raise ``ValueError`` if a concrete ``kind`` (of the ``agents``, when given) is outside 0..4.
+
+    Traced values (inside ``jit``/``vmap``) pass unchecked: there ``profile`` refuses them (module docstring).
+    """
+    if isinstance(kind, jax.core.Tracer) or isinstance(agents, jax.core.Tracer):
+        return
+    kind = np.asarray(kind)
+    bad = ~np.isin(kind, np.arange(NUM_ACTIONS))  # also a fractional or NaN kind
+    if agents is not None:
+        bad = bad & np.broadcast_to(np.asarray(agents, bool), bad.shape)
+    if np.any(bad):
+        where_bad = np.flatnonzero(bad.ravel())
+        raise ValueError(f"{where} must be an integer in 0..{NUM_ACTIONS - 1} ({', '.join(ACTION_NAMES)}); got "
+                         f"{kind.ravel()[where_bad[:3]].tolist()} at flat index {where_bad[:3].tolist()}")
 
 
 def emergency_gap(v_follower, v_leader, b_emergency, dt):
@@ -74,8 +97,10 @@ def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
     """
     road, d = params.road, params.driver
     slots = jnp.arange(veh.x.shape[-1], dtype=jnp.int32)
-    kind = jnp.clip(action.kind.astype(jnp.int32), 0, 4)
-    allowed = spec.action_mask[kind]
+    raw = action.kind.astype(jnp.int32)
+    in_range = (raw >= 0) & (raw < NUM_ACTIONS)
+    kind = jnp.where(in_range, raw, KEEP)  # an out-of-range kind is refused (counted as not_allowed), not clipped
+    allowed = spec.action_mask[kind] & in_range
     side = jnp.where(kind == LEFT, 1, -1)
     target = veh.lane + side
     wants_lc = (kind == LEFT) | (kind == RIGHT)

@@ -33,7 +33,8 @@ def _positive_int(name):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="zmerge", description=__doc__)
+    parser = argparse.ArgumentParser(prog="zmerge", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run the fast simulator and print a metrics summary")
     _config_args(sim)
@@ -98,9 +99,19 @@ def cmd_train(args) -> int:
     else:
         print(format_comparison({"learned": summary["final_eval"], **summary["references"]},
                                 f"{summary['method']} after {summary['step']} steps ({summary['wall_s'] / 60:.1f} min, "
-                                f"stopped by {summary['stopped_by']}); beats rule: {summary['beats_rule']}"))
+                                f"stopped by {summary['stopped_by']}); beats rule: {summary['beats_rule']}",
+                                (cfg.metrics.comfort_accel, cfg.metrics.acceptable_accel)))
         print(f"run folder: {summary['run']} (learning_curve.png, train.csv, eval.csv, tb/)")
+    _warn_slot_starved(summary["slot_starved"], cfg.traffic.max_vehicles, "in training and its evaluations")
     return 0
+
+
+def _warn_slot_starved(count: float, max_vehicles: int, where: str = "") -> None:
+    """Print ``metrics.slot_starved_warning`` to stderr when any insertion found every slot taken."""
+    from zmerge_jax.metrics import slot_starved_warning
+    msg = slot_starved_warning(count, max_vehicles, where)
+    if msg:
+        print(f"zmerge: {msg}", file=sys.stderr)
 
 
 def cmd_eval(args) -> int:
@@ -113,7 +124,9 @@ def cmd_eval(args) -> int:
     else:
         print(format_comparison(results, f"{out['method']} from {args.checkpoint} at PR {out['penetration_rate']}, "
                                          f"{out['episodes']} episodes x {out['steps']} steps, seed {out['seed']}; "
-                                         f"beats rule: {out['beats_rule']}"))
+                                         f"beats rule: {out['beats_rule']}", out["accel_thresholds"]))
+    starved = sum(r.get("slot_starved", 0.0) for r in results.values())
+    _warn_slot_starved(starved, out["max_vehicles"], "in the evaluation")
     return 0
 
 
@@ -126,20 +139,28 @@ COMPARISON_ROWS = (
     ("queue, acceleration lane", "queue_accel_lane_mean", "{:.2f}"),
     ("queue, pre-merging", "queue_premerge_mean", "{:.2f}"),
     ("outflow, veh/h per env", "outflow_veh_per_h", "{:.0f}"),
-    ("|a| > 1.47 m/s^2, %", "share_above_comfort_pct", "{:.1f}"),
-    ("|a| > 2.12 m/s^2, %", "share_above_acceptable_pct", "{:.1f}"),
+    ("|a| > {comfort} m/s^2, %", "share_above_comfort_pct", "{:.1f}"),
+    ("|a| > {acceptable} m/s^2, %", "share_above_acceptable_pct", "{:.1f}"),
     ("|jerk|, m/s^3", "mean_abs_jerk_mps3", "{:.2f}"),
     ("reward per agent-step", "reward_per_agent_step", "{:.4f}"),
     ("invalid actions, %", "invalid_action_share_pct", "{:.2f}"),
 )
 
 
-def format_comparison(results: dict, title: str) -> str:
-    """A table of the DESIGN.md metrics, one column per policy."""
+def _accel_labels(thresholds) -> dict:
+    """``{comfort}``/``{acceptable}`` of the labels: ``metrics.comfort_accel`` and ``metrics.acceptable_accel``."""
+    comfort, acceptable = thresholds
+    return dict(comfort=f"{comfort:g}", acceptable=f"{acceptable:g}")
+
+
+def format_comparison(results: dict, title: str, thresholds: tuple[float, float]) -> str:
+    """A table of the metrics of docs/metrics.md, one column per policy; ``thresholds`` are the run's
+    (``metrics.comfort_accel``, ``metrics.acceptable_accel``), m/s^2."""
     names = list(results)
-    width = max(len(r[0]) for r in COMPARISON_ROWS)
+    rows = [(label.format(**_accel_labels(thresholds)), key, fmt) for label, key, fmt in COMPARISON_ROWS]
+    width = max(len(r[0]) for r in rows)
     lines = [title, f"{'':<{width}}  " + "  ".join(f"{n:>10}" for n in names)]
-    for label, key, fmt in COMPARISON_ROWS:
+    for label, key, fmt in rows:
         cells = [fmt.format(results[n].get(key, float("nan"))) for n in names]
         lines.append(f"{label:<{width}}  " + "  ".join(f"{c:>10}" for c in cells))
     return "\n".join(lines)
@@ -193,6 +214,7 @@ def cmd_simulate(args) -> int:
     summary["config"] = str(args.config)
     summary["overrides"] = overrides
     summary["policy"] = args.policy
+    summary["accel_thresholds"] = (cfg.metrics.comfort_accel, cfg.metrics.acceptable_accel)
     summary["method"] = cfg.env.method if args.policy else None
     if args.policy is not None:
         summary.update(summarize_agents(series))
@@ -209,6 +231,7 @@ def cmd_simulate(args) -> int:
         print(json.dumps(summary, indent=2, default=float))
     else:
         print(format_summary(summary))
+    _warn_slot_starved(summary["slot_starved"], cfg.traffic.max_vehicles)
     return 0
 
 
@@ -225,7 +248,9 @@ def format_summary(summary: dict) -> str:
         ("queue, on-ramp", f"{summary['queue_ramp_mean']:.2f} vehicles"),
         ("inflow / outflow", f"{summary['inflow_veh_per_h']:.0f} / {summary['outflow_veh_per_h']:.0f} veh/h per env"),
         ("insertion backlog (end)", f"{summary['backlog_final_mean']:.1f} vehicles per env"),
-        ("|a| mean; > 1.47; > 2.12", f"{summary['mean_abs_accel_mps2']:.2f} m/s^2; {summary['share_above_comfort_pct']:.1f} %; "
+        ("slot-starved insertions", f"{summary['slot_starved']:.0f} (every vehicle slot taken; 0 expected)"),
+        ("|a| mean; > {comfort}; > {acceptable}".format(**_accel_labels(summary["accel_thresholds"])),
+         f"{summary['mean_abs_accel_mps2']:.2f} m/s^2; {summary['share_above_comfort_pct']:.1f} %; "
                                      f"{summary['share_above_acceptable_pct']:.1f} %"),
         ("|jerk| mean", f"{summary['mean_abs_jerk_mps3']:.2f} m/s^3"),
         ("lane changes per vehicle", f"{summary['lane_changes_per_veh']:.3f}"),

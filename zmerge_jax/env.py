@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from zmerge_jax import compaction
-from zmerge_jax.actions import AgentLimits, HybridAction, decode, profile
+from zmerge_jax.actions import AgentLimits, HybridAction, check_kinds, decode, profile
 from zmerge_jax.config import Config
 from zmerge_jax.methods import MethodSpec, method_spec
 from zmerge_jax.metrics import queue_lengths
@@ -112,8 +112,10 @@ class MergeEnv:
     def act(self, params: SimParams, state: EnvState, action: HybridAction):
         """Profile and decode ``action`` on ``state``: (VehicleControl, new min_gap (N,), checked kind, invalid counts).
 
-        The first half of ``step``; the SUMO twin calls it too and applies the control with libsumo.
+        The first half of ``step``; the SUMO twin calls it too and applies the control with libsumo. An agent's
+        kind outside 0..4 raises ``ValueError`` when the arrays are concrete (``actions.check_kinds``).
         """
+        check_kinds(action.kind, state.agents)
         veh = state.sim.vehicles
         kind, invalid = profile(params, self.sim.layout, veh, state.sim.sorted_keys, action, state.agents, self.spec,
                                 state.neighbours, self.limits.shield)

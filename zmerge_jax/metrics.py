@@ -16,6 +16,9 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
   mainline in the pre-merging zone (warmup_end..merge_start, summed over the mainline lanes); also
   reported: the on-ramp before the merging point (lane 0, ramp_start..merge_start);
 - outflow: vehicles leaving at x = length per hour; backlog: arrivals still waiting for insertion;
+- slot-starved insertions: lane-steps in which a waiting vehicle would have fitted on the road but every
+  vehicle slot (``traffic.max_vehicles``) was taken; anything above 0 means the road under-inserts
+  (``slot_starved_warning``);
 - comfort: mean |a|, share of vehicle-steps with |a| above ``comfort_accel`` and ``acceptable_accel``,
   mean |jerk| over vehicles present in both steps.
 """
@@ -129,7 +132,18 @@ def summarize(series: dict, num_envs: int, num_steps: int, step_length: float) -
         "share_above_acceptable_pct": ratio(s["above_acceptable"].sum(), veh_steps, 100.0),
         "mean_abs_jerk_mps3": ratio(s["jerk_sum"].sum(), s["jerk_count"].sum()),
         "lane_changes_per_veh": ratio(c["lane_changes"], c["inserted"]),
+        "slot_starved": c.get("slot_starved", 0.0),
     }
+
+
+def slot_starved_warning(count: float, max_vehicles: int, where: str = "") -> str | None:
+    """The warning for ``count`` slot-starved insertions (``summarize``'s ``slot_starved``), or None when 0."""
+    if not count > 0:
+        return None
+    place = f" {where}" if where else ""
+    return (f"warning: {count:.0f} insertions{place} found every vehicle slot taken (traffic.max_vehicles = "
+            f"{max_vehicles}): arrivals waited in the backlog that the road had room for, so the road under-"
+            f"inserts; raise traffic.max_vehicles")
 
 
 def summarize_agents(series: dict) -> dict:

@@ -223,7 +223,7 @@ class Simulator:
         # 3. Insertion of new arrivals (Poisson per lane, backlog, as fast as safe).
         key_arrive, key_type = jax.random.split(key)
         free = ~veh.active & ~state.vehicles.active
-        veh, backlog, inserted, arrivals, next_id = insert_arrivals(
+        veh, backlog, inserted, arrivals, next_id, starved = insert_arrivals(
             key_arrive, key_type, params, veh, state.backlog, state.next_id, state.step, self.num_lanes, free)
 
         # 4. Collision check after lane changes, on a fresh sort (kept for the next step).
@@ -240,7 +240,8 @@ class Simulator:
         ramp_failed = newly_stopped | (collided & ramp_pending & ~veh.stopped)
         counters = state.counters.add(inserted=inserted, exited=exited, collided=collided, is_av=veh.is_av,
                                       from_ramp=veh.from_ramp, merged=merged, merge_success=merge_success,
-                                      ramp_failed=ramp_failed, lane_change=lc.direction)
+                                      ramp_failed=ramp_failed, lane_change=lc.direction,
+                                      slot_starved=jnp.sum(starved).astype(jnp.int32))
         events = StepEvents(exited=exited, collided=collided, merged=merged, merge_success=merge_success,
                             lane_change=lc.direction, inserted=inserted, arrivals=arrivals)
         new_state = SimState(vehicles=veh, sorted_keys=keys, backlog=backlog, step=state.step + 1,

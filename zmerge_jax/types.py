@@ -180,10 +180,13 @@ class Counters:
     ramp_success: jax.Array    # ... without having stopped and without a collision in that step
     ramp_failed: jax.Array     # ramp vehicles that stopped on the acceleration lane, or collided before/in their merge
     lane_changes: jax.Array
+    slot_starved: jax.Array    # lane-steps where a waiting vehicle fitted on the road but every slot was taken
 
-    def add(self, *, inserted, exited, collided, is_av, from_ramp, merged, merge_success, ramp_failed, lane_change):
+    def add(self, *, inserted, exited, collided, is_av, from_ramp, merged, merge_success, ramp_failed, lane_change,
+            slot_starved=0):
         """The counters after one step, from its per-slot event masks (JAX or NumPy arrays of (N,); ``lane_change``
-        is the -1/0/+1 direction). One definition for the fast simulator and the SUMO twin."""
+        is the -1/0/+1 direction) and the step's count of slot-starved lanes (0 in the SUMO twin, which raises
+        instead). One definition for the fast simulator and the SUMO twin."""
         return Counters(
             inserted=self.inserted + inserted.sum(),
             exited=self.exited + exited.sum(),
@@ -195,6 +198,7 @@ class Counters:
             ramp_success=self.ramp_success + merge_success.sum(),
             ramp_failed=self.ramp_failed + ramp_failed.sum(),
             lane_changes=self.lane_changes + (lane_change != 0).sum(),
+            slot_starved=self.slot_starved + slot_starved,
         )
 
 

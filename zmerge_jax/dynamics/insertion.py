@@ -7,6 +7,11 @@ the largest v <= v0 with ``gap - s0 >= secure_gap(v, v_tail)``, so that IDM need
 comfortable braking (SUMO ``departSpeed="max"``). A new vehicle is an AV with probability equal to
 the penetration rate. A slot freed in this step is not reused before the next, so a slot never holds
 two vehicles within one step's events.
+
+When every slot is taken (``traffic.max_vehicles``), a lane whose waiting vehicle would fit on the road
+inserts nothing that step: the vehicle stays in the backlog. Such lane-steps are returned as ``starved``
+(counted as ``Counters.slot_starved``, reported by ``metrics.summarize``), so that a road with too few
+slots under-inserts loudly rather than silently (the SUMO twin raises instead).
 """
 from __future__ import annotations
 
@@ -81,7 +86,10 @@ def poisson(key, lam):
 
 def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, backlog, next_id, step,
                     num_lanes: int, free):
-    """Draw arrivals, insert what fits into ``free`` slots; returns (veh, backlog, inserted, arrivals, next_id)."""
+    """Draw arrivals, insert what fits into ``free`` slots.
+
+    Returns (veh, backlog, inserted (N,), arrivals (L,), next_id, starved (L,) bool: a lane that would have
+    inserted but found no free slot)."""
     d, road, traffic = params.driver, params.road, params.traffic
     n = veh.x.shape[-1]
     lanes = jnp.arange(num_lanes, dtype=jnp.int32)
@@ -136,4 +144,5 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     )
     inserted = put(jnp.zeros((n,), bool), True)
     backlog = backlog - ok.astype(jnp.int32)
-    return veh, backlog, inserted, arrivals, next_id + jnp.sum(ok).astype(jnp.int32)
+    starved = want & (first >= n)
+    return veh, backlog, inserted, arrivals, next_id + jnp.sum(ok).astype(jnp.int32), starved

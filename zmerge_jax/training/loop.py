@@ -217,9 +217,12 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
 
     if last_eval is None:
         last_eval = evaluate(int(ts.step), time.perf_counter() - wall0)
+    # insertions that found every slot taken, over the whole run (train.csv, eval.csv) and the references
+    starved = sum(r.get("slot_starved", 0.0) for r in read_csv(out / "train.csv") + read_csv(out / "eval.csv")
+                  + list(references.values()))
     summary = dict(run=str(out), method=cfg.env.method, step=int(ts.step), total_steps=t.total_steps,
                    stopped_by=stopped_by, wall_s=time.perf_counter() - wall0, final_eval=last_eval,
-                   references=references, beats_rule=beats(last_eval, references["rule"]))
+                   references=references, beats_rule=beats(last_eval, references["rule"]), slot_starved=starved)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     try:
         plot_learning_curves(out)
@@ -258,6 +261,8 @@ def score_checkpoint(path: str | Path, episodes: int | None = None, steps: int |
     if references:
         results.update(evaluate_references(trainer, key))
     return dict(checkpoint=str(path), method=cfg.env.method, penetration_rate=t.eval_penetration_rate,
+                accel_thresholds=(cfg.metrics.comfort_accel, cfg.metrics.acceptable_accel),
+                max_vehicles=cfg.traffic.max_vehicles,
                 episodes=t.eval_envs, steps=t.eval_steps, seed=t.eval_seed, overrides=list(overrides), results=results,
                 beats_rule=beats(results["learned"], results["rule"]) if references else None)
 

@@ -228,6 +228,22 @@ def test_not_allowed_under_baseline1(envs):
     assert int(new.sim.vehicles.lane[0]) == 2
 
 
+def test_out_of_range_kind_is_refused(zm):
+    """A kind outside 0..4 raises where it enters with concrete arrays; under jit it is refused as not_allowed
+    (keep), never clipped to a neighbouring kind (-1 used to become LEFT)."""
+    state = zm.build([250.0], [20.0], [0], [True])  # a ramp AV beside a free mainline: LEFT would merge
+    for bad in (-1, 5, 7):
+        with pytest.raises(ValueError, match=r"action.kind must be an integer in 0..4 .*got \[%d\] at flat index \[0\]"
+                           % bad):
+            zm.env.act(zm.quiet, state, act({0: (bad,)}))
+    with pytest.raises(ValueError, match="0..4"):
+        zm.env.act(zm.quiet, state, act()._replace(kind=jnp.full((N,), 2.5)))
+    zm.env.act(zm.quiet, state, act({5: (-1,)}))  # a slot that is not an agent: ignored
+    _, new, _, _, info = zm.run(state, act({0: (-1,)}))  # jitted step: refused, not clipped
+    assert counts(info) == dict(no_invalid(), not_allowed=1)
+    assert int(info["checked_kind"][0]) == KEEP and int(new.sim.vehicles.lane[0]) == 0
+
+
 # --------------------------------------------------------------------------------------------------
 # 2. Valid actions do what they say.
 # --------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-# zmerge default scenario: the Z-Merge paper's 320 m merge segment (DESIGN.md values).
+# zmerge default scenario: the Z-Merge paper's 320 m merge segment (docs/scenario.md; departures from the paper: docs/paper_departures.md).
 # Override any key from the command line: --set traffic.penetration_rate=0.4
 seed: 0
 road:                       # metres along the mainline axis x; m/s

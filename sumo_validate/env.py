@@ -47,7 +47,7 @@ from zmerge_jax.types import Counters, SimParams, SimState, StepEvents
 from sumo_validate.network import AV_TYPE, Scenario, build_scenario
 from sumo_validate.settings import SumoSettings, import_sumo
 
-SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (SUMO_NOTES.md)
+SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (docs/sumo_reference.md)
 SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default laneChangeMode
 RELEASE_SPEED = -1.0                 # setSpeed(-1): the car-following model drives again
 COUNTER_NAMES = tuple(f.name for f in dataclasses.fields(Counters))

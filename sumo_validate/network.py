@@ -1,4 +1,4 @@
-"""The DESIGN.md merge segment in SUMO, built from a zmerge ``Config`` with netconvert and cached by hash.
+"""The merge segment of docs/scenario.md in SUMO, built from a zmerge ``Config`` with netconvert and cached by hash.
 
 Edges (x = the zmerge mainline axis; a vehicle's x is its edge's offset + its lane position):
 
@@ -11,7 +11,7 @@ Edges (x = the zmerge mainline axis; a vehicle's x is its edge's offset + its la
 
 M = ``road.mainline_lanes``. The ramp's length is set explicitly (its drawn shape is diagonal). netconvert
 runs with ``--no-internal-links``, ``--junctions.limit-turn-speed -1`` (a curved junction would cap the
-ramp's speed) and ``--offset.disable-normalization`` (SUMO_NOTES.md). After building, every lane length,
+ramp's speed) and ``--offset.disable-normalization`` (docs/sumo_reference.md). After building, every lane length,
 lane count and connection is checked against the config (``NetworkError`` otherwise).
 
 Demand: one Poisson flow per lane (``period="exp(rate)"``, rate = flow / 3600 per second) with explicit

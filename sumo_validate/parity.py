@@ -6,7 +6,7 @@
 ``platoon``: one mainline lane, a scripted leader (speed profile applied exactly in both: SUMO speedMode 32
 + setSpeed, zmerge ``VehicleControl``) and IDM followers from the same initial state; the trajectories of
 both simulators, their largest position and speed differences per vehicle. Both run the same IDM
-equations (SUMO_NOTES.md), so what remains is floating point: zmerge computes in float32 (a position near
+equations (docs/sumo_reference.md), so what remains is floating point: zmerge computes in float32 (a position near
 x = 1 km is resolved to 6e-5 m, a speed near 25 m/s to 2e-6 m/s), SUMO in float64.
 
 ``traffic``: human-driven traffic (PR 0) at the config's demand: SUMO seeds through the twin

@@ -30,7 +30,7 @@ def default_cache_dir() -> Path:
 
 @dataclass(frozen=True)
 class SumoSettings:
-    """SUMO options of the twin (defaults: DESIGN.md and SUMO_NOTES.md)."""
+    """SUMO options of the twin (defaults: docs/scenario.md and docs/sumo_reference.md)."""
 
     cache_dir: str = ""              # where built scenarios are kept; "" = $ZMERGE_SUMO_CACHE or ~/.cache/zmerge/sumo
     collision_action: str = "remove"  # --collision.action; zmerge removes colliding vehicles

@@ -1,4 +1,4 @@
-"""Plain-Python reference of SUMO 1.28's IDM (MSCFModel_IDM), written from ../shared/SUMO_NOTES.md.
+"""Plain-Python reference of SUMO 1.28's IDM (MSCFModel_IDM), written from docs/sumo_reference.md.
 
 Independent of zmerge_jax's implementation: float64, scalar, one vehicle at a time.
 """

@@ -1,6 +1,6 @@
 """Parity with real SUMO: a scripted-leader IDM platoon from the same initial state in both simulators.
 
-Both run SUMO's IDM equations (SUMO_NOTES.md); what may differ is floating point: zmerge computes in
+Both run SUMO's IDM equations (docs/sumo_reference.md); what may differ is floating point: zmerge computes in
 float32, whose resolution near x = 1 km is 6.1e-5 m. Rounding at most that much per step for 300 steps
 gives 0.018 m, so trajectories must agree within 0.02 m; a speed is the IDM of the previous state, and
 float32 gap errors of that size move IDM's acceleration by under 1e-3 m/s^2 (d acc / d gap =

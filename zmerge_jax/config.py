@@ -4,7 +4,7 @@ Every number the simulator uses lives here, with its unit and its allowed range.
 from YAML (``configs/*.yaml``), optionally overridden from the command line
 (``--set traffic.penetration_rate=0.4``) and validated; every error names the key and what is allowed.
 
-Defaults are the paper's scenario as fixed in ``DESIGN.md``.
+Defaults are the paper's scenario as written down in docs/scenario.md (departures: docs/paper_departures.md).
 """
 from __future__ import annotations
 
@@ -119,7 +119,7 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class MetricsConfig:
-    """Thresholds of the DESIGN.md metrics."""
+    """Thresholds of the metrics (docs/metrics.md)."""
 
     queue_speed: float = _f(2.0, 0.0, 50.0, lo_open=True, doc="a vehicle below this speed is queued, m/s")
     stop_speed: float = _f(0.1, 0.0, 50.0, lo_open=True, doc="a ramp vehicle below this on the acceleration lane has stopped, m/s")

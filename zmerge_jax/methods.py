@@ -1,4 +1,4 @@
-"""The paper's methods as configuration: one environment, different masks (DESIGN.md, Baselines).
+"""The paper's methods as configuration: one environment, different masks (docs/environment.md, Methods; docs/paper_departures.md).
 
 | method | actions | longitudinal | lateral | RSU numbers | where agents act |
 |---|---|---|---|---|---|

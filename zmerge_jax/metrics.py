@@ -1,4 +1,4 @@
-"""The DESIGN.md metrics, one definition for the fast simulator and the SUMO twin.
+"""The metrics (docs/metrics.md, docs/scenario.md), one definition for the fast simulator and the SUMO twin.
 
 Per step, ``step_metrics`` reduces one environment's arrays to a dict of scalars (sums and counts,
 so that they add up exactly over environments and steps); ``summarize`` turns the totals into the

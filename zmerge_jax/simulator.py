@@ -1,6 +1,6 @@
 """The fast merge-segment simulator: ``reset(key, params)`` and ``step(key, state, params, control)``.
 
-One step follows SUMO's order (SUMO_NOTES.md): every vehicle plans its speed on the previous
+One step follows SUMO's order (docs/sumo_reference.md): every vehicle plans its speed on the previous
 state (synchronous update), all move (Euler), collisions are detected and removed, exits leave,
 lane changes run once, new arrivals are inserted where safe, and a second collision check follows
 the lane changes. Everything is jit-compiled, shapes are fixed (vehicle slots with an ``active``

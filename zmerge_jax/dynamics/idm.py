@@ -1,6 +1,6 @@
 """IDM exactly as SUMO 1.28 computes it (MSCFModel_IDM, one sub-step at dt = 0.1 s, Euler).
 
-See ../shared/SUMO_NOTES.md. All functions are elementwise and broadcast over vehicle slots.
+See docs/sumo_reference.md (IDM). All functions are elementwise and broadcast over vehicle slots.
 """
 from __future__ import annotations
 

@@ -282,6 +282,112 @@ def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_pat
     assert len(rows) == 1 + 4  # header + one row per chunk, none repeated by the resume
 
 
+def _learners_by_step(cfg, last_step):
+    """The learner of an uninterrupted run of ``cfg`` after every chunk up to ``last_step``: {step: learner}."""
+    from zmerge_jax.training.train import Trainer
+    tr = Trainer.for_config(cfg)
+    ts, out = tr.init(jax.random.PRNGKey(cfg.seed)), {}
+    while int(ts.step) < last_step:
+        ts, _ = tr.run_chunk(ts)
+        out[int(ts.step)] = jax.device_get(ts.learner)
+    return out
+
+
+def _assert_same_learner(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _restored(cfg, out):
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.train import Trainer
+    tr = Trainer.for_config(cfg)
+    return checkpoint.restore(out, jax.eval_shape(tr._init, jax.random.PRNGKey(cfg.seed)))[1]
+
+
+@SMOKE_GROUP
+def test_time_limit_and_ctrl_c_stops_resume_to_the_uninterrupted_run(smoke_run, tmp_path):
+    """``--max-minutes`` stops after a chunk, Ctrl-C (SIGINT to ``zmerge train``) in the middle of the run; each
+    leaves a checkpoint whose resume gives the parameters of the run that was never stopped, and no repeated
+    train.csv rows. The pair of files a stopped save can leave (a newer checkpoint beside an older policy)
+    reads the policy from the checkpoint."""
+    import shutil
+    import signal
+    import time
+
+    from zmerge_jax import config as config_mod
+    from zmerge_jax.training import checkpoint
+    from zmerge_jax.training.loop import run_training
+
+    cfg, smoke_out, _ = smoke_run
+    cfg = config_mod.replace(cfg, train=dict(total_steps=400))
+    # Time limit: stops after the first chunk.
+    timed = tmp_path / "timed"
+    first = run_training(cfg, timed, progress=False, max_seconds=1e-6)
+    assert first["stopped_by"] == "time limit" and first["step"] == 100
+    # Ctrl-C: the command line in its own process, interrupted once it has logged a chunk.
+    ctrl_c = tmp_path / "ctrl_c"
+    proc = subprocess.Popen([sys.executable, "-m", "zmerge_jax.cli", "train", "--config", SMOKE, "--out", str(ctrl_c),
+                             "--set", "train.total_steps=100000", "--no-progress"], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        csv_file = ctrl_c / "train.csv"
+        if csv_file.is_file() and len(csv_file.read_text().strip().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    assert "stopped by interrupted" in stdout and "continue with --resume" in stderr
+    stopped_at = int(checkpoint._read(ctrl_c / checkpoint.CHECKPOINT_FILE)[0]["step"])
+    assert 100 <= stopped_at < 100000
+    target = stopped_at + 200
+    reference = _learners_by_step(cfg, max(400, target))
+    _assert_same_learner(_restored(cfg, ctrl_c).learner, reference[stopped_at])
+    for out, total in ((timed, 400), (ctrl_c, target)):
+        resumed = run_training(config_mod.replace(cfg, train=dict(total_steps=total)), out, resume=True, progress=False)
+        assert resumed["step"] == total
+        _assert_same_learner(_restored(cfg, out).learner, reference[total])
+        steps = [float(r.split(",")[0]) for r in (out / "train.csv").read_text().strip().splitlines()[1:]]
+        assert steps == sorted(set(steps)) and steps[-1] == total  # none repeated, none lost at the end
+    # A save stopped between its two files: the older policy is not read beside the newer checkpoint.
+    assert checkpoint.policy_file(timed) == timed / checkpoint.POLICY_FILE
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    shutil.copy(timed / checkpoint.CHECKPOINT_FILE, mixed)
+    shutil.copy(smoke_out / checkpoint.POLICY_FILE, mixed)  # step 1500 of another run
+    with pytest.warns(RuntimeWarning, match="does not belong to"):
+        assert checkpoint.policy_file(mixed) == mixed / checkpoint.CHECKPOINT_FILE
+
+
+@SMOKE_GROUP
+def test_a_corrupt_or_misshapen_checkpoint_given_to_resume_is_refused_and_nothing_is_overwritten(smoke_run, tmp_path,
+                                                                                                   capsys):
+    import shutil
+
+    from flax import serialization
+
+    from zmerge_jax.cli import main
+    from zmerge_jax.training import checkpoint
+
+    _, smoke_out, _ = smoke_run
+    good = (smoke_out / checkpoint.CHECKPOINT_FILE).read_bytes()
+    raw = serialization.msgpack_restore(good)
+    kernel = raw["state"]["learner"]["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"]
+    raw["state"]["learner"]["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"] = kernel[:, :-1]  # one unit fewer
+    for name, payload, message in (("corrupt", good[: len(good) // 2], "corrupt or truncated"),
+                                   ("misshapen", serialization.msgpack_serialize(raw), "does not fit this run's state")):
+        run = tmp_path / name
+        shutil.copytree(smoke_out, run)
+        (run / checkpoint.CHECKPOINT_FILE).write_bytes(payload)
+        before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+        rc = main(["train", "--config", SMOKE, "--out", str(run), "--resume", "--no-progress"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "checkpoint error" in err and message in err, err
+        assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # nothing overwritten
+
+
 @SMOKE_GROUP
 def test_checkpoint_errors_are_clear(smoke_run, tmp_path):
     from zmerge_jax.training.checkpoint import CheckpointError, load_policy

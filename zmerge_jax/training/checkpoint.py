@@ -6,6 +6,11 @@ written to a temporary file in the same folder and renamed over the old one, so 
 never leaves a half-written checkpoint. ``meta`` holds the format version, the method, the observation
 layout and the whole configuration; loading checks them and says what does not match.
 
+The two files are a pair: both carry the same ``pair`` token (the step and a random id) in ``meta``, and
+``checkpoint.msgpack`` is written first. A run stopped between the two writes leaves a newer checkpoint
+beside an older policy; ``policy_file`` then reads the policy from the checkpoint (which holds the networks
+too), so a run folder always yields the networks of its checkpoint, and the next save writes the pair anew.
+
     cfg, policy = load_policy("runs/NAME")   # policy(key, obs, state, params) -> HybridAction
 """
 from __future__ import annotations
@@ -14,6 +19,8 @@ import json
 import os
 import tempfile
 import time
+import uuid
+import warnings
 from pathlib import Path
 
 import jax
@@ -34,9 +41,9 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be used: missing, corrupt, or made for something else."""
 
 
-def _meta(cfg: Config, kind: str, step: int) -> dict:
+def _meta(cfg: Config, kind: str, step: int, pair: str) -> dict:
     return dict(format=FORMAT, version=VERSION, kind=kind, method=cfg.env.method, obs_layout=OBS_LAYOUT,
-                obs_dim=OBS_DIM, step=int(step), saved_unix=time.time(), config=to_dict(cfg))
+                obs_dim=OBS_DIM, step=int(step), saved_unix=time.time(), config=to_dict(cfg), pair=pair)
 
 
 def _write_atomic(path: Path, payload: bytes) -> None:
@@ -58,14 +65,46 @@ def save(run_dir: str | Path, cfg: Config, train_state) -> Path:
     run_dir = Path(run_dir)
     host = jax.device_get(train_state)
     step = int(host.step)
+    pair = f"{step}-{uuid.uuid4().hex}"
     full = serialization.msgpack_serialize(
-        {"meta": json.dumps(_meta(cfg, "train_state", step)), "state": serialization.to_state_dict(host)})
+        {"meta": json.dumps(_meta(cfg, "train_state", step, pair)), "state": serialization.to_state_dict(host)})
     nets = {"actor": host.learner.actor, "q": host.learner.q}
     policy = serialization.msgpack_serialize(
-        {"meta": json.dumps(_meta(cfg, "policy", step)), "state": serialization.to_state_dict(nets)})
+        {"meta": json.dumps(_meta(cfg, "policy", step, pair)), "state": serialization.to_state_dict(nets)})
+    _write_atomic(run_dir / CHECKPOINT_FILE, full)  # first: a stop between the two leaves the newer checkpoint
     _write_atomic(run_dir / POLICY_FILE, policy)
-    _write_atomic(run_dir / CHECKPOINT_FILE, full)
     return run_dir / CHECKPOINT_FILE
+
+
+def _pair_of(path: Path) -> str | None:
+    """The ``pair`` token of a checkpoint file, read from its meta alone (None if unreadable or absent): the
+    meta is the map's first entry, so the state (the buffer, in a checkpoint) is not decoded."""
+    import msgpack
+    try:
+        with path.open("rb") as f:
+            unpacker = msgpack.Unpacker(f, raw=False)
+            for _ in range(unpacker.read_map_header()):
+                if unpacker.unpack() == "meta":
+                    return json.loads(unpacker.unpack()).get("pair")
+                unpacker.skip()
+    except Exception:
+        return None
+    return None
+
+
+def policy_file(run_dir: str | Path) -> Path:
+    """The file a run folder's policy is read from: ``policy.msgpack`` when it belongs to the folder's
+    checkpoint (the same ``pair`` token) or there is no checkpoint, else ``checkpoint.msgpack`` (module
+    docstring), with a warning."""
+    run_dir = Path(run_dir)
+    policy, full = run_dir / POLICY_FILE, run_dir / CHECKPOINT_FILE
+    if not policy.is_file():
+        return full
+    if not full.is_file() or _pair_of(policy) == _pair_of(full):
+        return policy
+    warnings.warn(f"{policy} does not belong to {full} (a save was stopped between the two files): reading the "
+                  f"policy from the checkpoint", RuntimeWarning, stacklevel=2)
+    return full
 
 
 def _read(path: Path) -> tuple[dict, dict]:
@@ -135,7 +174,7 @@ def load_policy(path: str | Path, method: str | None = None, capacity: int | Non
 
     path = Path(path)
     if path.is_dir():
-        path = path / POLICY_FILE if (path / POLICY_FILE).is_file() else path / CHECKPOINT_FILE
+        path = policy_file(path)
     meta, state = _read(path)
     check_method(meta, method, path)
     cfg = read_config(meta, path)

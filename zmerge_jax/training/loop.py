@@ -188,11 +188,13 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         while step < t.total_steps:
             new_ts, series = trainer.run_chunk(ts)
             series = jax.device_get(series)
-            ts = new_ts
-            prev, step = step, int(ts.step)
+            prev, step = step, int(new_ts.step)
             wall = time.perf_counter() - wall0
             row = dict(step=step, wall_s=wall, **chunk_row(series, cfg))
             train_log.write(row)
+            # Only now the chunk counts: a Ctrl-C before this line saves the previous state, whose resume drops
+            # the row just written (rows after the checkpoint are dropped), so no row is lost or repeated.
+            ts = new_ts
             scalars("train", row, step)
             bar.update(step - prev)
             bar.set_postfix(eps=f"{row['epsilon']:.2f}", q_loss=f"{row['q_loss']:.3f}",

@@ -344,6 +344,10 @@ def test_rear_end_collision_gives_done_and_safety_minus_one(zm):
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.active)[:3], [False, False, True])
     np.testing.assert_array_equal(np.asarray(new.agents)[:3], [False, False, True])
     assert int(new.sim.counters.collided) == 2 and int(new.sim.counters.av_collided) == 2
+    # reward.collision_penalty is charged to both colliders in this step, unsquashed, and to no one else.
+    priced = zm.quiet.replace(reward=zm.quiet.reward.replace(collision_penalty=jnp.float32(30.0)))
+    _, _, reward_priced, _, _ = zm.run(state, act(), params=priced)
+    np.testing.assert_allclose((np.asarray(reward_priced) - np.asarray(reward))[:3], [-30.0, -30.0, 0.0], atol=1e-5)
 
 
 def test_unsafe_agent_lane_change_collides_after_movement(zm):

@@ -56,6 +56,20 @@ def test_neutral_inputs_give_zero_terms(params):
         np.testing.assert_array_equal(terms[k], 0.0, err_msg=k)
 
 
+def test_collision_penalty_is_subtracted_unsquashed_in_the_collision_step_only(params):
+    """reward.collision_penalty: -penalty on top of the squashed sum where the vehicle collided, nothing elsewhere
+    (also not on a lane change or a short TTC); 0 (the default) is the paper's reward."""
+    p, road = params
+    inp = make_inputs(collided=[True, False, False], v=[32.0, 20.0, 32.0], leader_speed=[32.0, 10.0, 32.0],
+                      leader_gap=[50.0, 5.0, 50.0], changed_lane=[False, False, True], lateral_gap=[np.inf, np.inf, 1.0])
+    base, terms = compute_reward(p, road, inp)
+    np.testing.assert_allclose(base, squashed_total(p, terms))  # default 0: the paper's reward
+    penalised, terms2 = compute_reward(p.replace(collision_penalty=jnp.float32(30.0)), road, inp)
+    np.testing.assert_allclose(np.asarray(penalised) - np.asarray(base), [-30.0, 0.0, 0.0, 0.0], atol=1e-5)
+    for k in TERMS:  # the raw terms do not change
+        np.testing.assert_array_equal(np.asarray(terms2[k]), np.asarray(terms[k]))
+
+
 # ------------------------------------------------------------------------------------------ safety
 def test_collision_is_minus_one_regardless_of_ttc(params):
     # slot 0: collided with a leader far away; slot 1: collided with TTC 0.5 s; slot 2: collided after

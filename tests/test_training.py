@@ -463,3 +463,32 @@ def test_domain_randomisation_draws_per_environment_and_redraws_at_episode_start
     assert float(np.sum(m["agent_steps"])) > 0
     with pytest.raises(Exception, match="is not a driver parameter"):
         load_config(SMOKE, ["randomize.driver_params=[wheels]"])
+
+
+def test_domain_randomisation_never_draws_outside_the_validated_ranges():
+    """Every draw of every randomised parameter passes the range check of a configured value, at the widest
+    spreads allowed; a configuration whose draws could leave a range is refused when it loads."""
+    import dataclasses
+
+    from zmerge_jax.config import ConfigError, DriverConfig, TrafficConfig
+    from zmerge_jax.training.train import randomize_params
+    from zmerge_jax.types import make_params
+    cfg = load_config(SMOKE, ["randomize.enabled=true", "randomize.driver_spread=0.9", "randomize.demand_spread=0.9",
+                              "randomize.driver_params=[accel,decel,tau,min_gap,lc_assertive,speed_factor,"
+                              "lc_speed_gain,lc_keep_right,delta]"])
+    base = make_params(cfg)
+    draws = jax.jit(jax.vmap(lambda k: randomize_params(cfg, base, k)))(jax.random.split(jax.random.PRNGKey(0), 4000))
+    meta = {f.name: f.metadata for cls in (DriverConfig, TrafficConfig) for f in dataclasses.fields(cls)}
+    for section, names in ((draws.driver, cfg.randomize.driver_params), (draws.traffic, ("mainline_flow", "ramp_flow"))):
+        for name in names:
+            v, m = np.asarray(getattr(section, name)), meta[name]
+            assert v.std() > 0, name
+            if m["lo"] is not None:
+                assert (v > m["lo"]).all() if m["lo_open"] else (v >= m["lo"]).all(), (name, v.min())
+            if m["hi"] is not None:
+                assert (v < m["hi"]).all() if m["hi_open"] else (v <= m["hi"]).all(), (name, v.max())
+    for overrides, key in ((["randomize.driver_params=[lc_cooperative]"], "driver.lc_cooperative"),
+                           (["driver.speed_factor=2.9"], "driver.speed_factor"),
+                           (["traffic.mainline_flow=12000", "randomize.demand_spread=0.9"], "traffic.mainline_flow")):
+        with pytest.raises(ConfigError, match=f"outside the allowed range.*{key}"):
+            load_config(SMOKE, ["randomize.enabled=true", "randomize.driver_spread=0.2"] + overrides)

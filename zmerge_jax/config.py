@@ -382,6 +382,7 @@ class Config:
             raise ConfigError(f"train.buffer_size ({t.buffer_size}) must hold one step of every slot: at least "
                               f"train.num_envs x traffic.max_vehicles = {per_step}")
         validate(self.surrogate.apply(d), "driver (x surrogate.scales)")
+        self._check_randomize_draws()
         views = self.sim.view_slots
         if views and views <= self.road.num_lanes:
             raise ConfigError(f"sim.view_slots ({views}) must be 0 (off) or more than the {self.road.num_lanes} "
@@ -393,6 +394,29 @@ class Config:
         if t.eval_seed == self.seed:
             raise ConfigError(f"train.eval_seed must differ from seed ({self.seed}): evaluation roads are never "
                               "used in training")
+
+    def _check_randomize_draws(self) -> None:
+        """Domain randomisation never draws outside the validated ranges: the extremes of every draw (the fast
+        simulator's driver x (1 -/+ randomize.driver_spread), the flows x (1 -/+ randomize.demand_spread)) must
+        pass the same range checks as a configured value."""
+        r = self.randomize
+        if not r.enabled:
+            return
+
+        def scaled(section, names, factor):  # to 12 digits: 1 - 0.9 is 0.09999999999999998 in floating point
+            return dataclasses.replace(section, **{n: float(f"{getattr(section, n) * factor:.12g}") for n in names})
+
+        driver = self.surrogate.apply(self.driver)
+        for sign in (-1.0, 1.0):
+            for section, names, spread, key in ((driver, r.driver_params, r.driver_spread, "randomize.driver_spread"),
+                                                (self.traffic, ("mainline_flow", "ramp_flow"), r.demand_spread,
+                                                 "randomize.demand_spread")):
+                try:
+                    validate(scaled(section, names, 1.0 + sign * spread), "driver" if section is driver else "traffic")
+                except ConfigError as err:
+                    raise ConfigError(f"domain randomisation would draw outside the allowed range at x "
+                                      f"{1.0 + sign * spread:g} ({key} = {spread:g}): {err}; narrow the spread or "
+                                      f"leave the parameter out of randomize.driver_params") from None
 
 
 # --------------------------------------------------------------------------------------------------

@@ -243,7 +243,8 @@ class SumoMergeEnv:
             if slot is None:
                 free_slots = np.flatnonzero(free & ~inserted)
                 if free_slots.size == 0:
-                    raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n}; raise it")
+                    raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n} at step {self._step} "
+                                    f"({self._step * self.dt:.1f} s); raise it")
                 slot = int(free_slots[0])
                 self._slot[vid], self._vid[slot] = slot, vid
                 inserted[slot] = True

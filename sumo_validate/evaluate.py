@@ -295,8 +295,11 @@ def _run_ray(spec, seeds, out: Path, on_done) -> None:
 
 
 def run_seeds(spec: EvalSpec, seeds: list, out: Path, workers: int = 2, backend: str = "local",
-              show_progress: bool = True) -> dict:
-    """Run every seed; returns the final ``results.json`` content (see the module docstring)."""
+              show_progress: bool = True, on_progress=None) -> dict:
+    """Run every seed; returns the final ``results.json`` content (see the module docstring).
+
+    ``on_progress(seed, steps)``, if given, is called in this process as the local workers report steps done
+    (every ``PROGRESS_EVERY`` steps; not with Ray)."""
     from tqdm import tqdm
 
     from sumo_validate.network import build_scenario
@@ -308,8 +311,10 @@ def run_seeds(spec: EvalSpec, seeds: list, out: Path, workers: int = 2, backend:
     summaries, failures = {}, {}
     bar = tqdm(total=len(seeds) * steps, unit="step", desc=f"sumo-eval {len(seeds)} seeds", disable=not show_progress)
 
-    def on_progress(seed, n):
+    def progress(seed, n):
         bar.update(n)
+        if on_progress is not None:
+            on_progress(seed, n)
 
     def on_done(seed, summary, error):
         if summary is not None:
@@ -324,7 +329,7 @@ def run_seeds(spec: EvalSpec, seeds: list, out: Path, workers: int = 2, backend:
         if backend == "ray":
             _run_ray(spec, seeds, out, on_done)
         elif backend == "local":
-            _run_local(spec, seeds, out, workers, on_progress, on_done)
+            _run_local(spec, seeds, out, workers, progress, on_done)
         else:
             raise EvalError(f"unknown backend {backend!r}; allowed: local, ray")
     finally:

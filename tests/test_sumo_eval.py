@@ -6,8 +6,6 @@ import json
 import multiprocessing
 import os
 import signal
-import threading
-import time
 
 import pytest
 
@@ -54,32 +52,39 @@ def test_sumo_eval_rule_policy_end_to_end(tmp_path, cache, capsys):
     assert s1["vehicle_steps"] != s2["vehicle_steps"]
 
 
-def test_a_seed_whose_process_dies_is_reported_and_the_others_are_kept(tmp_path, cache):
+def test_a_seed_whose_process_dies_or_raises_mid_run_is_reported_and_the_others_are_kept(tmp_path, cache):
+    """Seed 2's worker is SIGKILLed once it has reported 100 of its 200 steps (in the middle of its run, not at
+    start); a worker whose road overflows its 8 slots raises the twin's error some steps into its run. Each
+    failure is reported with its cause, and the other seeds' results are kept."""
+    from sumo_validate.evaluate import PROGRESS_EVERY
     spec = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=64",), policy="keep", duration=20.0,
                     settings=SumoSettings(cache_dir=cache))
-    killed = []
+    killed, reported = [], {}
 
-    def kill_seed_2():  # SIGKILL the seed-2 process this test started, by its pid, while it starts up
-        deadline = time.time() + 60
-        while time.time() < deadline and not killed:
-            for proc in multiprocessing.active_children():
-                if proc.name == f"{WORKER_NAME}2" and proc.pid:
-                    time.sleep(1.0)
-                    os.kill(proc.pid, signal.SIGKILL)
-                    killed.append(proc.pid)
-                    break
-            time.sleep(0.05)
+    def kill_seed_2_mid_run(seed, steps):  # SIGKILL the seed-2 process this test started, by its pid
+        reported[seed] = reported.get(seed, 0) + steps
+        if seed == 2 and not killed:
+            (proc,) = [p for p in multiprocessing.active_children() if p.name == f"{WORKER_NAME}2"]
+            os.kill(proc.pid, signal.SIGKILL)
+            killed.append(reported[2])
 
-    killer = threading.Thread(target=kill_seed_2)
-    killer.start()
-    results = run_seeds(spec, [1, 2], tmp_path, workers=2, show_progress=False)
-    killer.join()
-    assert killed
+    results = run_seeds(spec, [1, 2], tmp_path / "killed", workers=2, show_progress=False,
+                        on_progress=kill_seed_2_mid_run)
+    assert killed == [PROGRESS_EVERY] and PROGRESS_EVERY < 200  # killed half-way through its 200 steps
     assert results["finished"] == [1] and list(results["failed"]) == [2]
     assert "died" in results["failed"][2] and "-9" in results["failed"][2]
-    on_disk = json.loads((tmp_path / "results.json").read_text())
+    on_disk = json.loads((tmp_path / "killed" / "results.json").read_text())
     assert on_disk["finished"] == [1] and on_disk["per_seed"][0]["seed"] == 1
-    assert (tmp_path / "seed_1.json").is_file() and not (tmp_path / "seed_2.json").exists()
+    assert (tmp_path / "killed" / "seed_1.json").is_file() and not (tmp_path / "killed" / "seed_2.json").exists()
+
+    crowded = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=8",), policy="keep", duration=20.0,
+                       settings=SumoSettings(cache_dir=cache))
+    results = run_seeds(crowded, [3], tmp_path / "raised", workers=1, show_progress=False)
+    assert results["finished"] == [] and list(results["failed"]) == [3]
+    error = results["failed"][3]
+    assert "TwinError: more vehicles on the road than traffic.max_vehicles = 8 at step" in error, error
+    assert int(error.split(" at step ")[1].split()[0]) > 10  # raised in the middle of the run, not at its start
+    assert (tmp_path / "raised" / "seed_3.error.txt").is_file()
 
 
 @pytest.fixture(scope="module")

@@ -102,15 +102,18 @@ def test_simulate_groups_share_roads_and_trace_once(small):
     run(stack([other, other, params]), jax.random.PRNGKey(4))  # new values, same shapes: no retrace
 
 
-def test_search_finds_its_own_traffic(default_cfg):
-    """Targets made by the fast simulator itself at scale 1 on the search's own roads: the identity (round 0's
-    first candidate) has loss 0 and is the best."""
-    cfg = load_config(DEFAULT_CONFIG, TINY)
+def test_search_brings_displaced_scales_back(default_cfg):
+    """Targets made by the fast simulator itself with ``tau`` scaled by 2 on the search's own roads: the search
+    starts at the identity (loss far from 0) and must find a scale near 2 and cut the loss by at least 4x."""
+    cfg = load_config(DEFAULT_CONFIG, TINY + ["calibrate.params=[tau]", "calibrate.population=8",
+                                              "calibrate.elites=3", "calibrate.iterations=2"])
     c = cfg.calibrate
-    targets = FastRunner(cfg, c.fit_demands, c.envs, c.duration, c.seed).run([np.ones(len(c.params))])[0]
+    true_scale = 2.0
+    targets = FastRunner(cfg, c.fit_demands, c.envs, c.duration, c.seed).run([np.array([true_scale])])[0]
     result = search(cfg, targets, progress=False)
-    assert result["identity_loss"] == 0.0 and result["best_loss"] == 0.0
-    assert result["best_scales"] == [1.0] * len(c.params)
+    assert result["identity_loss"] > 1.0  # displaced: the uncalibrated simulator misses the targets
+    assert result["best_loss"] < 0.25 * result["identity_loss"], result
+    assert abs(math.log(result["best_scales"][0] / true_scale)) < 0.5 * math.log(true_scale), result["best_scales"]
     assert len(result["history"]) == c.iterations
 
 
@@ -124,6 +127,11 @@ def test_zmerge_calibrate_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "fitted surrogate scales" in proc.stdout and "check loss, new demands" in proc.stdout
     report = json.loads((out / "calibration.json").read_text())
+    # the search lowered the fit loss below the uncalibrated one (round 0's identity) against SUMO's targets
+    assert report["search"]["best_loss"] < report["search"]["identity_loss"], report["search"]
+    # and on SUMO seeds and fast roads the fit never used, at the fitted demand (7.1 -> 5.1 when written)
+    fit_check = report["check"]["losses"]["fit demands"]
+    assert fit_check["after"] < fit_check["before"], fit_check
     assert report["check"]["demands"] == [1.0, 0.5] and report["check"]["seeds"] == [2]
     assert {r["demand"] for r in report["check"]["rows"]} == {1.0, 0.5}
     assert set(report["check"]["losses"]) == {"fit demands", "new demands"}

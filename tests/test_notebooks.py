@@ -4,6 +4,7 @@ import os
 
 import nbclient
 import nbformat
+import numpy as np
 
 from tests.conftest import ROOT
 
@@ -22,6 +23,37 @@ def execute(name: str, out) -> "nbformat.NotebookNode":
     return nb
 
 
+def table_rows(md: str) -> list[list[str]]:
+    """The cells of every body row of the Markdown tables in ``md``."""
+    rows = [[c.strip() for c in line.strip()[2:-2].split(" | ")] for line in md.splitlines()  # labels hold |a|
+            if line.startswith("|") and not line.startswith("|---")]
+    return [r for r in rows if r[0] not in ("demand", "policy")]
+
+
+def mean_of(cell: str) -> float:
+    """``12.3 +- 0.4`` or ``12.3`` -> 12.3."""
+    return float(cell.split("+-")[0])
+
+
+def check_numbers(rows, value_columns, gap_pairs, sign):
+    """Every value of a row is a finite number in the range of its metric, and every gap column is
+    ``sign x (value - SUMO)`` to the table's rounding (a gap computed from other numbers would not be)."""
+    ranges = {"mean speed": (0.0, 32.0), "ramp success": (0.0, 100.0), "outflow": (0.0, 20000.0),
+              "collisions": (0.0, 100.0)}
+    assert rows
+    for r in rows:
+        metric = r[1]
+        values = [mean_of(r[i]) for i in value_columns]
+        assert all(np.isfinite(values)), r
+        for name, (lo, hi) in ranges.items():
+            if metric.startswith(name) or name in metric:
+                assert all(lo <= v <= hi for v in values), r
+        for value_col, sumo_col, gap_col in gap_pairs:
+            decimals = len(r[gap_col].split(".")[1]) if "." in r[gap_col] else 0
+            expected = sign * (mean_of(r[value_col]) - mean_of(r[sumo_col]))
+            assert abs(float(r[gap_col]) - expected) <= 1.5 * 10.0 ** -decimals + 1e-9, r
+
+
 def outputs(nb, kind):
     return [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == kind]
 
@@ -34,6 +66,8 @@ def test_traffic_gap_notebook(tmp_path):
         assert (tmp_path / f).stat().st_size > 0, f
     table = (tmp_path / "traffic_gaps.md").read_text()
     assert "### PR 0 " in table and "ramp success" in table and "| x1 |" in table
+    # | demand | metric | SUMO (mean +- std) | zmerge | gap | calibrated | gap |: gap = zmerge - SUMO
+    check_numbers(table_rows(table), (2, 3, 5), ((3, 2, 4), (5, 2, 6)), sign=1.0)
 
 
 def test_policy_transfer_notebook(tmp_path):
@@ -41,5 +75,7 @@ def test_policy_transfer_notebook(tmp_path):
     assert not outputs(nb, "error")
     table = (tmp_path / "policy_transfer.md").read_text()
     assert "zmerge randomised" in table and "ramp success" in table
+    # | policy | metric | fast | fast calibrated | SUMO | gap vs fast | gap vs fast calibrated |: gap = SUMO - fast
+    check_numbers(table_rows(table), (2, 3, 4), ((2, 4, 5), (3, 4, 6)), sign=-1.0)
     assert (tmp_path / "policy_transfer.png").stat().st_size > 0
     assert (tmp_path / "runs" / "fast-zmerge-rand" / "policy.msgpack").is_file()

@@ -39,15 +39,15 @@ def test_default_demand_congests_and_the_ramp_queues(full):
     assert heavy["queue_premerge_mean"] > 0.5
     assert heavy["queue_ramp_mean"] > light["queue_ramp_mean"] + 0.02
     assert heavy["ramp_success_rate_pct"] < light["ramp_success_rate_pct"]
-    # Light traffic leaves as it arrives (1400 veh/h, less the first ~13 s before the first exit); the heavy
-    # demand (8100 veh/h) arrives in full (inserted + still waiting, to Poisson noise of about 2 %) but the merge
-    # passes well under 60 % of it, more than at light demand.
-    light_demand, heavy_demand = 2 * 600 + 200, 2 * 3600 + 900
-    assert 0.85 * light_demand < light["outflow_veh_per_h"] < 1.05 * light_demand
+    # Both demands arrive in full (inserted + still waiting, to Poisson noise: 467 and 2700 expected arrivals, sd
+    # 4.6 % and 1.9 %); light traffic leaves as it arrives (all but the few vehicles on the road at the end),
+    # while the merge passes well under 60 % of the heavy demand, yet more than at light demand.
     per_env_hours = STEPS * 0.1 / 3600
-    arrived = heavy["inflow_veh_per_h"] + heavy["backlog_final_mean"] / per_env_hours
-    assert 0.95 * heavy_demand < arrived < 1.05 * heavy_demand
-    assert light["outflow_veh_per_h"] < heavy["outflow_veh_per_h"] < 0.6 * heavy_demand
+    for s, demand, tolerance in ((light, 2 * 600 + 200, 0.2), (heavy, 2 * 3600 + 900, 0.06)):
+        arrived = s["inflow_veh_per_h"] + s["backlog_final_mean"] / per_env_hours
+        assert (1 - tolerance) * demand < arrived < (1 + tolerance) * demand, (arrived, demand)
+    assert light["outflow_veh_per_h"] > 0.9 * light["inflow_veh_per_h"]
+    assert light["outflow_veh_per_h"] < heavy["outflow_veh_per_h"] < 0.6 * (2 * 3600 + 900)
     assert heavy["slot_starved"] == 0 and light["slot_starved"] == 0  # 128 slots hold even the jam
     # Speed falls as the segment fills: the last minute is slower than the first.
     speed = heavy_series["speed_sum"] / np.maximum(heavy_series["active"], 1)

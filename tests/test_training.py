@@ -327,21 +327,27 @@ def test_time_limit_and_ctrl_c_stops_resume_to_the_uninterrupted_run(smoke_run, 
     assert first["stopped_by"] == "time limit" and first["step"] == 100
     # Ctrl-C: the command line in its own process, interrupted once it has logged a chunk.
     ctrl_c = tmp_path / "ctrl_c"
-    proc = subprocess.Popen([sys.executable, "-m", "zmerge_jax.cli", "train", "--config", SMOKE, "--out", str(ctrl_c),
-                             "--set", "train.total_steps=100000", "--no-progress"], cwd=ROOT, text=True,
+    # The child installs Python's Ctrl-C handler itself: a test runner's worker may ignore SIGINT, an ignored SIGINT
+    # is inherited, and Python then installs none. total_steps bounds the run if the signal were missed.
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            "from zmerge_jax.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", code, "train", "--config", SMOKE, "--out", str(ctrl_c),
+                             "--set", "train.total_steps=5000", "--no-progress"], cwd=ROOT, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None:
+    try:
         csv_file = ctrl_c / "train.csv"
-        if csv_file.is_file() and len(csv_file.read_text().strip().splitlines()) >= 2:
-            break
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=600)
+        while proc.poll() is None and not (csv_file.is_file() and len(csv_file.read_text().splitlines()) >= 2):
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=900)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     assert proc.returncode == 0, stderr[-3000:]
     assert "stopped by interrupted" in stdout and "continue with --resume" in stderr
     stopped_at = int(checkpoint._read(ctrl_c / checkpoint.CHECKPOINT_FILE)[0]["step"])
-    assert 100 <= stopped_at < 100000
+    assert 100 <= stopped_at < 5000
     target = stopped_at + 200
     reference = _learners_by_step(cfg, max(400, target))
     _assert_same_learner(_restored(cfg, ctrl_c).learner, reference[stopped_at])

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from zmerge_jax.accounting import ramp_events, stops
-from zmerge_jax.actions import PROFILER_REASONS, HybridAction
+from zmerge_jax.actions import PROFILER_REASONS, HybridAction, check_kinds
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.env import EnvState, MergeEnv
@@ -54,7 +54,7 @@ from zmerge_jax.types import Counters, SimParams, SimState, StepEvents
 from sumo_validate.network import AV_TYPE, Scenario, build_scenario
 from sumo_validate.settings import SumoSettings, import_sumo
 
-SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (SUMO_NOTES.md)
+SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (docs/sumo_reference.md)
 SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default laneChangeMode
 RELEASE_SPEED = -1.0                 # setSpeed(-1): the car-following model drives again
 COUNTER_NAMES = tuple(f.name for f in dataclasses.fields(Counters))
@@ -187,6 +187,7 @@ class SumoMergeEnv:
         if not self._running:
             raise TwinError("call reset() before step()")
         state = self.state
+        check_kinds(action.kind, state.agents)  # _act is jitted, where a kind outside 0..4 could not raise
         floats, ints, flags, invalid = jax.device_get(self._act(self.params, state, action))
         (speed, min_gap), (lane_change, checked), (speed_mask, agents) = floats, ints, flags
         self._apply(agents, speed, speed_mask, lane_change, min_gap)
@@ -279,7 +280,8 @@ class SumoMergeEnv:
             new = [i for i, slot in enumerate(slots) if slot is None]
             free_slots = np.flatnonzero(free)
             if len(new) > free_slots.size:
-                raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n}; raise it")
+                raise TwinError(f"more vehicles on the road than traffic.max_vehicles = {n} at step {self._step} "
+                                f"({self._step * self.dt:.1f} s); raise it")
             for i, slot in zip(new, free_slots.tolist()):  # departures: a few per step at most
                 vid = ids[i]
                 slots[i], self._slot[vid], self._vid[slot] = slot, slot, vid

@@ -39,7 +39,16 @@ def test_default_demand_congests_and_the_ramp_queues(full):
     assert heavy["queue_premerge_mean"] > 0.5
     assert heavy["queue_ramp_mean"] > light["queue_ramp_mean"] + 0.02
     assert heavy["ramp_success_rate_pct"] < light["ramp_success_rate_pct"]
-    assert heavy["outflow_veh_per_h"] < 0.95 * 2 * 3600 + 900  # far below the demand
+    # Both demands arrive in full (inserted + still waiting, to Poisson noise: 467 and 2700 expected arrivals, sd
+    # 4.6 % and 1.9 %); light traffic leaves as it arrives (all but the few vehicles on the road at the end),
+    # while the merge passes well under 60 % of the heavy demand, yet more than at light demand.
+    per_env_hours = STEPS * 0.1 / 3600
+    for s, demand, tolerance in ((light, 2 * 600 + 200, 0.2), (heavy, 2 * 3600 + 900, 0.06)):
+        arrived = s["inflow_veh_per_h"] + s["backlog_final_mean"] / per_env_hours
+        assert (1 - tolerance) * demand < arrived < (1 + tolerance) * demand, (arrived, demand)
+    assert light["outflow_veh_per_h"] > 0.9 * light["inflow_veh_per_h"]
+    assert light["outflow_veh_per_h"] < heavy["outflow_veh_per_h"] < 0.6 * (2 * 3600 + 900)
+    assert heavy["slot_starved"] == 0 and light["slot_starved"] == 0  # 128 slots hold even the jam
     # Speed falls as the segment fills: the last minute is slower than the first.
     speed = heavy_series["speed_sum"] / np.maximum(heavy_series["active"], 1)
     assert speed[-600:].mean() < speed[:600].mean()

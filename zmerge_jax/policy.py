@@ -10,6 +10,11 @@ renamed over the old one, so an interrupted write never leaves a half-written fi
 format version, the method, the observation layout and the whole configuration; loading checks them and
 says what does not match. ``load_policy`` also reads the networks out of a trainer's ``checkpoint.msgpack``.
 
+A trainer's run folder holds both files as a pair: both carry the same ``pair`` token (the step and a random
+id) in ``meta``, and ``checkpoint.msgpack`` is written first. A run stopped between the two writes leaves a
+newer checkpoint beside an older policy; ``policy_file`` then reads the policy from the checkpoint (which
+holds the networks too), so a run folder always yields the networks of its checkpoint.
+
     cfg, policy = load_policy("runs/NAME")   # policy(key, obs, state, params) -> HybridAction
 """
 from __future__ import annotations
@@ -18,6 +23,8 @@ import json
 import os
 import tempfile
 import time
+import uuid
+import warnings
 from pathlib import Path
 
 import jax
@@ -99,10 +106,15 @@ def greedy_policy(actor_net: ParamActor, q_net: QNetwork, mask, actor, q, limits
 
 
 # -- files -----------------------------------------------------------------------------------------
-def file_meta(cfg: Config, kind: str, step: int) -> dict:
+def new_pair(step: int) -> str:
+    """A fresh ``pair`` token for the files of one save (module docstring)."""
+    return f"{int(step)}-{uuid.uuid4().hex}"
+
+
+def file_meta(cfg: Config, kind: str, step: int, pair: str | None = None) -> dict:
     """The ``meta`` of a policy (``kind="policy"``) or checkpoint (``"train_state"``) file."""
     return dict(format=FORMAT, version=VERSION, kind=kind, method=cfg.env.method, obs_layout=OBS_LAYOUT,
-                obs_dim=OBS_DIM, step=int(step), saved_unix=time.time(), config=to_dict(cfg))
+                obs_dim=OBS_DIM, step=int(step), saved_unix=time.time(), config=to_dict(cfg), pair=pair)
 
 
 def encode(meta: dict, state) -> bytes:
@@ -157,11 +169,43 @@ def check_method(meta: dict, method: str | None, path: Path) -> None:
         raise CheckpointError(f"{path} holds a {meta.get('method')!r} policy, not {method!r}")
 
 
-def save_policy(run_dir: str | Path, cfg: Config, actor, q, step: int) -> Path:
-    """Write ``policy.msgpack`` (the networks ``actor`` and ``q`` trained on ``cfg``) into ``run_dir``."""
+def save_policy(run_dir: str | Path, cfg: Config, actor, q, step: int, pair: str | None = None) -> Path:
+    """Write ``policy.msgpack`` (the networks ``actor`` and ``q`` trained on ``cfg``) into ``run_dir``;
+    ``pair``: the token of the checkpoint it belongs to, if any (module docstring)."""
     path = Path(run_dir) / POLICY_FILE
-    write_atomic(path, encode(file_meta(cfg, "policy", step), {"actor": actor, "q": q}))
+    write_atomic(path, encode(file_meta(cfg, "policy", step, pair), {"actor": actor, "q": q}))
     return path
+
+
+def pair_of(path: Path) -> str | None:
+    """The ``pair`` token of a policy or checkpoint file, read from its meta alone (None if unreadable or
+    absent): the meta is the map's first entry, so the state (the buffer, in a checkpoint) is not decoded."""
+    import msgpack
+    try:
+        with path.open("rb") as f:
+            unpacker = msgpack.Unpacker(f, raw=False)
+            for _ in range(unpacker.read_map_header()):
+                if unpacker.unpack() == "meta":
+                    return json.loads(unpacker.unpack()).get("pair")
+                unpacker.skip()
+    except Exception:
+        return None
+    return None
+
+
+def policy_file(run_dir: str | Path) -> Path:
+    """The file a run folder's policy is read from: ``policy.msgpack`` when it belongs to the folder's
+    checkpoint (the same ``pair`` token) or there is no checkpoint, else ``checkpoint.msgpack`` (module
+    docstring), with a warning."""
+    run_dir = Path(run_dir)
+    policy, full = run_dir / POLICY_FILE, run_dir / CHECKPOINT_FILE
+    if not policy.is_file():
+        return full
+    if not full.is_file() or pair_of(policy) == pair_of(full):
+        return policy
+    warnings.warn(f"{policy} does not belong to {full} (a save was stopped between the two files): reading the "
+                  f"policy from the checkpoint", RuntimeWarning, stacklevel=2)
+    return full
 
 
 def load_policy(path: str | Path, method: str | None = None, capacity: int | None = None):
@@ -175,7 +219,7 @@ def load_policy(path: str | Path, method: str | None = None, capacity: int | Non
 
     path = Path(path)
     if path.is_dir():
-        path = path / POLICY_FILE if (path / POLICY_FILE).is_file() else path / CHECKPOINT_FILE
+        path = policy_file(path)
     meta, state = read_file(path)
     check_method(meta, method, path)
     cfg = read_config(meta, path)

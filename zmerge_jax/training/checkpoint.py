@@ -3,7 +3,9 @@
 A run folder holds ``checkpoint.msgpack`` (everything: networks, optimisers, buffer, environments, PRNG key,
 step) and ``policy.msgpack`` (the networks only, ``zmerge_jax.policy.save_policy``). Both files have the
 format of ``zmerge_jax.policy`` (``{"meta", "state"}``, written atomically, checked on loading); a policy
-is loaded with ``zmerge_jax.policy.load_policy``, from either file.
+is loaded with ``zmerge_jax.policy.load_policy``, from either file. The two files are a pair (one ``pair``
+token, the checkpoint written first; ``zmerge_jax.policy.policy_file`` says which one a folder's policy is
+read from).
 """
 from __future__ import annotations
 
@@ -14,8 +16,10 @@ import numpy as np
 from flax import serialization
 
 from zmerge_jax.config import Config
-from zmerge_jax.policy import (CHECKPOINT_FILE, CheckpointError, check_method, encode, file_meta, read_file,
-                               save_policy, write_atomic)
+from zmerge_jax.policy import (CHECKPOINT_FILE, POLICY_FILE, CheckpointError, check_method, encode, file_meta,
+                               new_pair, policy_file, read_file, save_policy, write_atomic)
+
+__all__ = ["CHECKPOINT_FILE", "POLICY_FILE", "CheckpointError", "policy_file", "restore", "save"]
 
 
 def save(run_dir: str | Path, cfg: Config, train_state) -> Path:
@@ -23,9 +27,10 @@ def save(run_dir: str | Path, cfg: Config, train_state) -> Path:
     run_dir = Path(run_dir)
     host = jax.device_get(train_state)
     step = int(host.step)
-    full = encode(file_meta(cfg, "train_state", step), host)
-    save_policy(run_dir, cfg, host.learner.actor, host.learner.q, step)
-    write_atomic(run_dir / CHECKPOINT_FILE, full)
+    pair = new_pair(step)
+    write_atomic(run_dir / CHECKPOINT_FILE, encode(file_meta(cfg, "train_state", step, pair), host))
+    # second: a stop between the two leaves the newer checkpoint, which policy_file then reads
+    save_policy(run_dir, cfg, host.learner.actor, host.learner.q, step, pair)
     return run_dir / CHECKPOINT_FILE
 
 

@@ -28,7 +28,10 @@ driver:                     # SUMO defaults for IDM; LC2013-like lane changing
   lc_speed_gain: 1.0
   lc_keep_right: 1.0
   lc_cooperative: 1.0
-  lc_cooperative_margin: 1.0
+  lc_cooperative_margin: 0.0     # m, extra room of a follower braking for a merger (0 = SUMO)
+  lc_cooperative_speed: -1.0     # LC2013 lcCooperativeSpeed (-1 = lc_cooperative, SUMO's default)
+  lc_strategic: 1.0              # LC2013 lcStrategic
+  lc_lookahead_left: 2.0         # LC2013 lcLookaheadLeft
   speed_gain_threshold: 0.2
   speed_gain_lookahead: 1.0
   keep_right_time: 5.0

@@ -159,7 +159,9 @@ def vtype_attributes(cfg: Config) -> str:
     return (f'carFollowModel="IDM" accel="{d.accel}" decel="{d.decel}" emergencyDecel="{d.emergency_decel}" '
             f'tau="{d.tau}" minGap="{d.min_gap}" delta="{d.delta}" length="{d.length}" maxSpeed="{d.max_speed}" '
             f'speedFactor="{d.speed_factor}" speedDev="0" laneChangeModel="LC2013" lcAssertive="{d.lc_assertive}" '
-            f'lcSpeedGain="{d.lc_speed_gain}" lcKeepRight="{d.lc_keep_right}" lcCooperative="{d.lc_cooperative}"')
+            f'lcSpeedGain="{d.lc_speed_gain}" lcKeepRight="{d.lc_keep_right}" lcCooperative="{d.lc_cooperative}" '
+            f'lcStrategic="{d.lc_strategic}" lcLookaheadLeft="{d.lc_lookahead_left}"'
+            + (f' lcCooperativeSpeed="{d.lc_cooperative_speed}"' if d.lc_cooperative_speed >= 0 else ""))
 
 
 def _write_routes(cfg: Config, settings: SumoSettings, out: Path, duration: float) -> None:

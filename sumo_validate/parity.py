@@ -2,12 +2,15 @@
 
     python -m sumo_validate.parity platoon [--json]
     python -m sumo_validate.parity traffic [--seeds 3] [--duration 300] [--envs 8] [--json]
+    python -m sumo_validate.parity scenes [--only NAME ...] [--set key=value] [--json]
 
 ``platoon``: one mainline lane, a scripted leader (speed profile applied exactly in both: SUMO speedMode 32
 + setSpeed, zmerge ``VehicleControl``) and IDM followers from the same initial state; the trajectories of
 both simulators, their largest position and speed differences per vehicle. Both run the same IDM
 equations (SUMO_NOTES.md), so what remains is floating point: zmerge computes in float32 (a position near
 x = 1 km is resolved to 6e-5 m, a speed near 25 m/s to 2e-6 m/s), SUMO in float64.
+
+``scenes``: the scripted merge scenes of ``sumo_validate.scenes`` (one merger, a lane-1 stream) in both.
 
 ``traffic``: human-driven traffic (PR 0) at the config's demand: SUMO seeds through the twin
 (``sumo_validate.evaluate``) beside zmerge environments (``zmerge_jax.rollout``), the same metric definitions.
@@ -162,9 +165,13 @@ def traffic(config: str | Path = DEFAULT_CONFIG, overrides: tuple = (), seeds: i
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["scenes"]:
+        from sumo_validate import scenes
+        return scenes.main(argv[1:])
     parser = argparse.ArgumentParser(prog="python -m sumo_validate.parity", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("probe", choices=("platoon", "traffic"))
+    parser.add_argument("probe", choices=("platoon", "traffic", "scenes"))
     parser.add_argument("--config", default=str(DEFAULT_CONFIG))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--envs", type=int, default=8)

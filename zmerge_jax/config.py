@@ -91,8 +91,16 @@ class DriverConfig:
     lc_assertive: float = _f(1.0, 0.0, 100.0, lo_open=True, doc="LC2013 lcAssertive: secure gaps are divided by it")
     lc_speed_gain: float = _f(1.0, 0.0, 100.0, doc="LC2013 lcSpeedGain: eagerness to change for speed (0 = never)")
     lc_keep_right: float = _f(1.0, 0.0, 100.0, doc="LC2013 lcKeepRight: eagerness to return right (0 = never)")
-    lc_cooperative: float = _f(1.0, 0.0, 1.0, doc="mainline followers brake for a blocked merger (0 = never)")
-    lc_cooperative_margin: float = _f(1.0, 0.0, 50.0, doc="extra room a cooperating follower leaves behind the merger, m")
+    lc_cooperative: float = _f(1.0, 0.0, 1.0, doc="LC2013 lcCooperative: willingness to change lanes to let a merger "
+                               "in, and the default of lc_cooperative_speed (0 = never)")
+    lc_cooperative_margin: float = _f(0.0, 0.0, 50.0, doc="extra room a follower braking for a merger leaves behind "
+                                      "it, m (0 = SUMO)")
+    lc_cooperative_speed: float = _f(-1.0, -1.0, 1.0, doc="LC2013 lcCooperativeSpeed: how fully a vehicle follows lane-"
+                                     "change speed advice (-1 = lc_cooperative, SUMO's default)")
+    lc_strategic: float = _f(1.0, -1.0, 100.0, doc="LC2013 lcStrategic: scales the look-ahead distance of the "
+                             "strategic change off the acceleration lane (< 0 = never urgent)")
+    lc_lookahead_left: float = _f(2.0, 0.0, 100.0, lo_open=True, doc="LC2013 lcLookaheadLeft: factor of the "
+                                  "look-ahead distance for changes to the left")
     speed_gain_threshold: float = _f(0.2, 0.0, 100.0, lo_open=True, doc="accumulated relative gain that triggers a change")
     speed_gain_lookahead: float = _f(1.0, 0.0, 20.0, lo_open=True, doc="horizon of the anticipated speed per lane, s")
     keep_right_time: float = _f(5.0, 0.0, 100.0, lo_open=True, doc="seconds of a free right lane before returning right")

@@ -15,8 +15,8 @@ import jax.numpy as jnp
 
 from zmerge_jax import compaction
 from zmerge_jax.config import Config
-from zmerge_jax.dynamics import idm
-from zmerge_jax.dynamics.gather import scatter_min, take
+from zmerge_jax.dynamics import idm, strategic
+from zmerge_jax.dynamics.gather import take
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
 from zmerge_jax.dynamics.neighbours import (INACTIVE_KEY, KeyLayout, Neighbour, compact, lane_neighbours,
@@ -78,7 +78,8 @@ class Simulator:
         zi = jnp.zeros((n,), jnp.int32)
         veh = VehicleState(active=zb, vehicle_id=zi - 1, x=zf, v=zf, accel=zf, lane=zi, is_av=zb, from_ramp=zb,
                            min_gap=zf + params.driver.min_gap, speed_gain_left=zf, speed_gain_right=zf,
-                           keep_right=zf, merge_blocked=zb, stopped=zb, lane_changes=zi, depart_step=zi)
+                           keep_right=zf, merge_blocked=zb, lookahead_speed=zf,
+                           lc_advice=zf + jnp.inf, stopped=zb, lane_changes=zi, depart_step=zi)
         z = jnp.zeros((), jnp.int32)
         counters = Counters(**{name: z for name in Counters.__dataclass_fields__})
         return SimState(vehicles=veh, sorted_keys=jnp.full((n,), INACTIVE_KEY, jnp.int32),  # = the sort of an empty road
@@ -145,28 +146,16 @@ class Simulator:
         comfortable = v - d.decel * dt
 
         # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
-        # A blocked merger does the same to slot in behind its target-lane leader once that one is ahead
-        # (not while the two are side by side), braking at most comfortably.
         v_left = jnp.maximum(idm.follow_speed(d, v, gap_to(l_lead), speed_of(l_lead), True, v0, veh.min_gap, dt, free),
                              comfortable)
-        no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed)
-        follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & (no_pass | (veh.merge_blocked & (lane == 0)))
+        no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed) & (lane >= 1)
+        follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & no_pass
         v_advice = jnp.where(follow_left, v_left, jnp.inf)
-
-        # Cooperation (LC2013 informFollower): a blocked merger asks its target-lane follower to make room;
-        # the follower brakes towards following the merger (``lc_cooperative_margin`` behind it), at most at
-        # lc_cooperative x its comfortable deceleration.
-        f = jnp.maximum(l_foll.slot, 0)
-        asks = veh.merge_blocked & (lane == 0) & l_foll.exists & (d.lc_cooperative > 0)
-        v_f = take(veh.v, f)
-        gap_f = x - d.length - take(veh.x, f) - d.lc_cooperative_margin
-        v_yield = idm.follow_speed(d, v_f, gap_f, v, True, v0, take(veh.min_gap, f), dt, take(free, f))
-        v_yield = jnp.maximum(v_yield, v_f - d.lc_cooperative * d.decel * dt)
-        v_coop = scatter_min(jnp.full((self.num_slots,), jnp.inf), jnp.where(asks, f, self.num_slots), v_yield)
-        v_advice = jnp.minimum(v_advice, v_coop)
 
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
         v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
+        # LC2013 speed advice of the last lane-change phase (mergers and their neighbours; dynamics/strategic.py)
+        v_next = strategic.patch_speed(d, v_next, veh.lc_advice)
         v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)
         return jnp.where(veh.active, v_next, 0.0), lead, foll
 
@@ -218,6 +207,7 @@ class Simulator:
         merged = veh.active & (veh.lane == 0) & (new_lane == 1)
         veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
                           keep_right=lc.keep_right, merge_blocked=lc.merge_blocked,
+                          lookahead_speed=lc.lookahead_speed, lc_advice=lc.lc_advice,
                           lane_changes=veh.lane_changes + (lc.direction != 0))
 
         # 3. Insertion of new arrivals (Poisson per lane, backlog, as fast as safe).

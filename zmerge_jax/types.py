@@ -51,6 +51,9 @@ class DriverParams:
     lc_keep_right: jax.Array
     lc_cooperative: jax.Array
     lc_cooperative_margin: jax.Array       # m
+    lc_cooperative_speed: jax.Array        # (< 0: lc_cooperative)
+    lc_strategic: jax.Array
+    lc_lookahead_left: jax.Array
     speed_gain_threshold: jax.Array
     speed_gain_lookahead: jax.Array        # s
     keep_right_time: jax.Array             # s
@@ -161,6 +164,8 @@ class VehicleState:
     speed_gain_right: jax.Array  # (N,) ... to the right
     keep_right: jax.Array        # (N,) accumulated keep-right desire
     merge_blocked: jax.Array     # (N,) bool, wanted to merge last step but no safe gap
+    lookahead_speed: jax.Array   # (N,) m/s, LC2013's look-ahead speed (``dynamics/strategic.py``)
+    lc_advice: jax.Array         # (N,) m/s, LC2013 speed advice for the next step (inf: none; ``strategic.py``)
     stopped: jax.Array           # (N,) bool, a ramp vehicle that stopped on the acceleration lane
     lane_changes: jax.Array      # (N,) int32, lane changes so far
     depart_step: jax.Array       # (N,) int32, step of insertion

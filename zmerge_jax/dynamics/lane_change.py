@@ -1,6 +1,10 @@
 """Lane changing close to SUMO's LC2013, vectorised over slots; runs after movement, once per step.
 
-- Strategic: a ramp vehicle on the acceleration lane wants left and merges as soon as the gap is safe.
+- Strategic: a ramp vehicle on the acceleration lane has to change left (LC2013's urgency, the blocker
+  logic and the speed advice it gives itself and its lane-1 neighbours: ``strategic.py``); it changes where
+  the gaps are safe (a non-urgent one only where lane 1 is not slower than its own speed).
+- Cooperative: a lane-1 vehicle asked to make room by such a merger changes left where it can, unless the
+  change is more inconvenient (relative speed loss) than ``lc_cooperative``.
 - Speed gain: a mainline vehicle accumulates the relative gain of the anticipated speed in the left
   (right) lane, ``dt * (v_target - v_own) / max(v_target, v_own)``, decaying by 0.5 per second when
   there is none; it changes when the sum exceeds ``speed_gain_threshold / lc_speed_gain``.
@@ -24,7 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics import idm, strategic
 from zmerge_jax.dynamics.gather import scatter_max, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, lane_neighbours, restrict
 from zmerge_jax.road import lanes_adjacent
@@ -37,6 +41,8 @@ class LaneChangeResult(NamedTuple):
     speed_gain_right: jax.Array  # (N,)
     keep_right: jax.Array        # (N,)
     merge_blocked: jax.Array     # (N,) bool
+    lookahead_speed: jax.Array   # (N,)
+    lc_advice: jax.Array         # (N,) speed advice for the next step (inf: none)
 
 
 def _take(values, nb: Neighbour, fill):
@@ -57,6 +63,12 @@ def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbou
 
 def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour):
     """LC2013's gap test against the target-lane leader and follower (gaps exclude minGap)."""
+    lead_ok, foll_ok = gap_tests(params, veh, leader, follower)
+    return lead_ok & foll_ok
+
+
+def gap_tests(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour):
+    """(leader gap safe, follower gap safe): MSLaneChanger::checkChange at the current speeds."""
     d = params.driver
     lead_gap = _take(veh.x, leader, 0.0) - d.length - veh.x - veh.min_gap
     lead_need = idm.secure_gap(d, veh.v, _take(veh.v, leader, 0.0)) / d.lc_assertive
@@ -66,7 +78,7 @@ def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: N
     foll_need = idm.secure_gap(d, foll_v, veh.v) / d.lc_assertive
     lead_ok = ~leader.exists | ((lead_gap >= lead_need) & (lead_gap >= 0.0))
     foll_ok = ~follower.exists | ((foll_gap >= foll_need) & (foll_gap >= 0.0))
-    return lead_ok & foll_ok
+    return lead_ok, foll_ok
 
 
 def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys,
@@ -88,8 +100,14 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     r_lead, r_foll = restrict(r_lead, right_adj), restrict(r_foll, right_adj)
 
     # --- desires -------------------------------------------------------------------------------
+    hv = ~control.lane_change_mask
     on_accel_lane = veh.active & (lane == 0) & (x >= road.merge_start)
     strategic_left = on_accel_lane & left_adj
+    lookahead = jnp.where(veh.active, strategic.update_lookahead(veh.lookahead_speed, veh.v, dt), 0.0)
+    urgent, remaining, left_space = strategic.urgency(params, veh, lookahead, strategic_left & hv)
+    lead_ok_l, foll_ok_l = gap_tests(params, veh, l_lead, l_foll)
+    advice = strategic.merge_advice(params, veh, urgent, remaining, left_space, l_lead, l_foll, lead_ok_l,
+                                    foll_ok_l, v0, idm.free_term(d, veh.v, v0))
     mainline = veh.active & (lane >= 1)
     hv_right_ok = right_adj & (right_lane >= 1)  # HVs never move onto the acceleration lane
 
@@ -119,13 +137,16 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
         0.0)
     keep_right_go = keep_right * d.lc_keep_right >= 1.0
 
-    want_left = strategic_left | (mainline & left_adj & speed_left)
+    # cooperative: asked to make room by an urgent merger (LC2013 amBlockingFollower), unless inconvenient
+    inconvenience = jnp.minimum(1.0, jnp.maximum(-gain_left, -sg_left / threshold))
+    help_left = mainline & left_adj & advice.blocking_follower & (inconvenience <= d.lc_cooperative)
+    strategic_go = strategic_left & (urgent | (v_left >= veh.v))
+    want_left = strategic_go | help_left | (mainline & left_adj & speed_left)
     want_right = ~want_left & mainline & hv_right_ok & (speed_right | keep_right_go)
 
     # --- safety and one change per gap ---------------------------------------------------------
-    safe_left = is_safe(params, veh, l_lead, l_foll)
+    safe_left = lead_ok_l & foll_ok_l
     safe_right = is_safe(params, veh, r_lead, r_foll)
-    hv = ~control.lane_change_mask
     go_left = hv & want_left & safe_left
     go_right = hv & want_right & safe_right
     direction = jnp.where(go_left, 1, jnp.where(go_right, -1, 0)).astype(jnp.int32)
@@ -152,5 +173,7 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
         speed_gain_right=jnp.where(changed | ~veh.active, zero, sg_right),
         keep_right=jnp.where(changed | ~veh.active, zero, keep_right),
         merge_blocked=blocked,
+        lookahead_speed=jnp.where(changed | ~veh.active, zero, lookahead),
+        lc_advice=jnp.where(changed | ~veh.active, jnp.inf, advice.advice),
     )
 

@@ -1,0 +1,194 @@
+"""LC2013's strategic change off the acceleration lane: urgency, the blocker logic and the speed advice.
+
+Read from SUMO's ``MSLCM_LC2013`` (``_wantsChange``, ``informLeader``, ``informFollower``, ``_patchSpeed``)
+and ``MSLaneChanger::checkChange``; docs/model.md describes the model and docs/sim2sim.md measures it.
+Everything is elementwise over vehicle slots (one environment; vmap for more); a merger's neighbours are
+its leader and follower in lane 1.
+
+- **Look-ahead speed** (``myLookAheadSpeed``): rises with the speed at once and decays towards it by
+  ``1 - LOOK_AHEAD_SPEED_MEMORY`` per second; reset to 0 by a lane change.
+- **Urgency**: a ramp vehicle on the acceleration lane has to change left; the change is *urgent* when the
+  usable distance (to the dead end, less the occupation of lane 1 there) is below the look-ahead distance
+  ``look-ahead speed x LOOK_FORWARD x lc_strategic x lc_lookahead_left + 2 (length + minGap)``. Its
+  remaining time is ``max(dt, distance to the dead end / look-ahead speed / URGENCY)``. A non-urgent one
+  changes only where lane 1 is not slower (LC2013's "change towards the best lane" without speed loss).
+- **informLeader** (an urgent merger): its planned speed is at most its stop speed for the dead end. Blocked by
+  the lane-1 leader, it overtakes only where it is faster, the road is congested (below 60 km/h: no passing
+  on the right otherwise) and there is room and time for it; otherwise it slows to fall in behind that
+  leader (at least ``MIN_FALLBEHIND`` m/s^2 spread over the remaining time, at most ``decel``). Not blocked
+  by the leader, it keeps a safe following speed behind it.
+- **informFollower** (an urgent merger blocked by its lane-1 follower, unless it overtakes the leader): the
+  follower is asked to (a) let it cut in while it is ``HELP_OVERTAKE`` faster and will open the gap in the
+  remaining time, (b) brake (at most ``decel``) to follow the merger where braking for one second would open
+  a secure gap, (c) brake at ``decel`` where the gap will open within the remaining time, or else (d) keep
+  its speed (no faster than the merger + ``HELP_OVERTAKE``) and pass, while the merger slows to let it pass.
+  Blocked only by the leader, it asks the follower for a safe following speed behind it.
+- **Patch speed**: every vehicle takes the lowest advice within ``[max(0, v - decel dt), vMax]`` (vMax:
+  its car-following speed), blended ``lc_cooperative_speed x advice + (1 - lc_cooperative_speed) x vMax``;
+  advice outside that range is ignored (so a follower never brakes harder than ``decel`` for a merger).
+- A lane-1 vehicle that is asked as a blocking follower changes left to make room where it can
+  (cooperative change; ``lane_change.py``), unless that is more inconvenient than ``lc_cooperative``.
+
+Secure gaps are IDM's (``idm.secure_gap``) divided by ``lc_assertive`` (``lane_change.is_safe``), at any speed: a
+standing merger needs a follower gap of ``secure_gap(v_follower, 0)`` and no leader gap beyond minGap.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics.gather import scatter_min, take
+from zmerge_jax.dynamics.neighbours import Neighbour
+from zmerge_jax.types import DriverParams, SimParams, VehicleState
+
+# MSLCM_LC2013's constants (#defines there, not vType parameters)
+LOOK_FORWARD = 10.0                 # s, look-ahead time of the strategic distance
+LOOK_AHEAD_SPEED_MEMORY = 0.9       # per second
+URGENCY = 2.0                       # the remaining time is divided by it
+HELP_OVERTAKE = 10.0 / 3.6          # m/s, speed margin to cut in without help / to be passed
+MIN_FALLBEHIND = 7.0 / 3.6          # m/s^2, least deceleration to fall in behind a blocking leader
+HELP_DECEL_FACTOR = 1.0             # a helping follower assumes this x its decel
+CUT_IN_LEFT_SPEED_THRESHOLD = 27.0  # m/s
+MAX_ONRAMP_LENGTH = 200.0           # m, a longer acceleration lane is not treated as an on-ramp
+POSITION_EPS = 0.1                  # m, SUMO's POSITION_EPS
+
+
+class MergeAdvice(NamedTuple):
+    """LC2013 speed advice for the next step (inf: none) and who was asked to make room."""
+
+    advice: jax.Array              # (N,) lowest advised next speed of each slot, only advice >= its vMin
+    blocking_follower: jax.Array   # (N,) bool, asked as the blocking follower of an urgent merger
+
+
+def update_lookahead(lookahead, v, dt):
+    """LC2013's ``myLookAheadSpeed`` after one step at speed ``v``."""
+    memory = 1.0 - (1.0 - LOOK_AHEAD_SPEED_MEMORY) * dt
+    return jnp.where(v > lookahead, v, jnp.maximum(0.0, memory * lookahead + (1.0 - memory) * v))
+
+
+def brake_gap(d: DriverParams, v, dt):
+    """MSCFModel::brakeGap (Euler): distance to stop braking at ``decel`` step by step, plus ``v tau``."""
+    reduction = d.decel * dt
+    n = jnp.floor(v / reduction)
+    return dt * (n * v - reduction * n * (n + 1.0) / 2.0) + v * d.tau
+
+
+def min_next_speed(d: DriverParams, v, dt):
+    """MSCFModel::minNextSpeed: ``max(0, v - decel dt)``."""
+    return jnp.maximum(0.0, v - d.decel * dt)
+
+
+def _follow(d, v, net_gap, v_leader, v0, s0, dt, free):
+    """SUMO's followSpeed for a gap that excludes ``s0`` (the IDM here takes the bumper gap)."""
+    return idm.follow_speed(d, v, net_gap + s0, v_leader, True, v0, s0, dt, free)
+
+
+def urgency(params: SimParams, veh: VehicleState, lookahead, wants: jax.Array):
+    """(urgent (N,), remaining seconds (N,), distance to the dead end (N,)) of vehicles that ``wants`` to leave
+    the acceleration lane; the look-ahead speed is the updated one."""
+    d, road = params.driver, params.road
+    left_space = road.accel_lane_end - veh.x
+    in_zone = veh.active & (veh.lane == 1) & (veh.x > road.merge_start) & (veh.x <= road.accel_lane_end)
+    occupation = jnp.sum(jnp.where(in_zone, d.length + veh.min_gap, 0.0))
+    la_dist = lookahead * LOOK_FORWARD * d.lc_strategic * d.lc_lookahead_left + 2.0 * (d.length + veh.min_gap)
+    urgent = wants & (d.lc_strategic >= 0) & (left_space - occupation < la_dist)
+    remaining = jnp.maximum(params.sim.step_length, left_space / jnp.maximum(lookahead, idm.NUMERICAL_EPS) / URGENCY)
+    return urgent, remaining, left_space
+
+
+def merge_advice(params: SimParams, veh: VehicleState, urgent, remaining, left_space, lead: Neighbour,
+                 foll: Neighbour, lead_ok, foll_ok, v0, free) -> MergeAdvice:
+    """informLeader / informFollower of every ``urgent`` merger (module docstring), as next-step advice.
+
+    ``lead``/``foll``: the lane-1 leader and follower of each slot; ``lead_ok``/``foll_ok``: the gap tests.
+    """
+    d = params.driver
+    dt = params.sim.step_length
+    n = veh.x.shape[-1]
+    x, v, L = veh.x, veh.v, d.length
+    vmin = min_next_speed(d, v, dt)
+    blocked_lead = urgent & lead.exists & ~lead_ok
+    blocked_foll = urgent & foll.exists & ~foll_ok
+
+    # --- informLeader ------------------------------------------------------------------------------
+    planned = jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free))
+    li = jnp.maximum(lead.slot, 0)
+    v_l, a_l = take(veh.v, li), take(veh.accel, li)
+    gap_l = take(x, li) - L - x - veh.min_gap
+    neigh_next_speed = v_l - dt * jnp.maximum(1.0, -a_l)
+    neigh_next_gap = gap_l + dt * (neigh_next_speed - planned)
+    target = jnp.maximum(vmin, _follow(d, v, neigh_next_gap, neigh_next_speed, v0, veh.min_gap, dt, free))
+    overtake_dist = jnp.maximum(0.0, gap_l + (L + take(veh.min_gap, li)) + L + idm.secure_gap(d, v_l, v))
+    dv = planned - v_l
+    overtake_time = jnp.where(dv > 0, overtake_dist / jnp.maximum(dv, idm.NUMERICAL_EPS), remaining + 1.0)
+    congested = v < d.congested_speed
+    cannot_overtake = ((dv < 0) | (~congested & (d.overtake_right < 0.5))
+                       | (left_space - brake_gap(d, v, dt) < overtake_dist) | (remaining < overtake_time))
+    fall_decel = jnp.minimum(d.decel, jnp.maximum(MIN_FALLBEHIND, (v - target) / remaining))
+    fall_speed = jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
+    slows = target < v
+    own = jnp.where(blocked_lead & cannot_overtake, jnp.where(slows, fall_speed, target),
+                    jnp.where(urgent & lead.exists & ~blocked_lead, target, jnp.inf))
+    planned = jnp.where(blocked_lead & cannot_overtake & slows, fall_speed,
+                        jnp.where(urgent & lead.exists & ~blocked_lead, jnp.minimum(target, planned), planned))
+    overtakes = blocked_lead & ~cannot_overtake   # the leader is asked to keep its speed; no informFollower
+    to_leader = jnp.where(overtakes, v_l, jnp.inf)
+
+    # --- informFollower ----------------------------------------------------------------------------
+    fi = jnp.maximum(foll.slot, 0)
+    v_f, fmin_gap = take(veh.v, fi), take(veh.min_gap, fi)
+    free_f = take(free, fi)
+    gap_f = x - L - take(x, fi) - fmin_gap
+    p = jnp.maximum(planned, 0.0)
+    asks = blocked_foll & ~overtakes
+    cut_in = (p - v_f >= HELP_OVERTAKE) & (
+        (idm.secure_gap(d, v_f, p) - gap_f) / remaining < p - v_f)
+    help_decel = d.decel * HELP_DECEL_FACTOR
+    neigh_new = jnp.maximum(0.0, v_f - help_decel * dt)
+    neigh_new_1s = jnp.maximum(0.0, v_f - help_decel)
+    dv_f = planned - neigh_new_1s
+    decel_gap = gap_f + dv_f
+    secure = idm.secure_gap(d, neigh_new_1s, p)
+    coop_gap = gap_f - d.lc_cooperative_margin
+    vsafe1 = jnp.maximum(neigh_new, _follow(d, v_f, coop_gap + dt * planned, planned, v0, fmin_gap, dt, free_f))
+    vsafe = jnp.maximum(neigh_new, _follow(d, v_f, coop_gap + dt * (planned - vsafe1), planned, v0, fmin_gap, dt,
+                                           free_f))
+    brake_to_follow = (decel_gap > 0) & (decel_gap >= secure)
+    brake_eventually = (dv_f > 0) & (dv_f * remaining > secure - decel_gap + POSITION_EPS)
+    vhelp = jnp.maximum(v_f, v + HELP_OVERTAKE)
+    slow_a_bit = (v_f > v) & ((planned > CUT_IN_LEFT_SPEED_THRESHOLD)
+                              | (params.road.accel_lane_end - params.road.merge_start > MAX_ONRAMP_LENGTH))
+    vhelp_slow = jnp.maximum(neigh_new, v + HELP_OVERTAKE)
+    slow_then = slow_a_bit & ((v_f - v) / help_decel < remaining)
+    vhelp = jnp.where(slow_a_bit, vhelp_slow, vhelp)
+    to_follower = jnp.where(cut_in, p - HELP_OVERTAKE,
+                            jnp.where(brake_to_follow, vsafe, jnp.where(brake_eventually, neigh_new, vhelp)))
+    passed = asks & ~cut_in & ~brake_to_follow & ~brake_eventually & ~slow_then
+    overtake_by_f = gap_f + (L + veh.min_gap) + L + idm.secure_gap(d, p, vhelp)
+    own = jnp.minimum(own, jnp.where(passed, jnp.maximum(vhelp - overtake_by_f / remaining, v - d.decel * dt),
+                                     jnp.inf))
+    # blocked by the leader only: the follower keeps a safe speed behind the merger
+    keep_behind = urgent & ~overtakes & foll.exists & ~blocked_foll & blocked_lead
+    safe1 = _follow(d, v_f, gap_f + dt * planned, planned, v0, fmin_gap, dt, free_f)
+    safe = _follow(d, v_f, gap_f + dt * (planned - safe1), planned, v0, fmin_gap, dt, free_f)
+    to_follower = jnp.where(asks, to_follower, jnp.where(keep_behind, safe, jnp.inf))
+
+    # --- collect: each slot keeps the lowest advice it can follow (>= its vMin) --------------------------
+    def usable(adv, slot_min):
+        return jnp.where(adv >= slot_min - 1e-6, adv, jnp.inf)
+
+    advice = usable(own, vmin)
+    advice = scatter_min(advice, jnp.where(overtakes, li, n), usable(to_leader, take(vmin, li)))
+    advice = scatter_min(advice, jnp.where(asks | keep_behind, fi, n), usable(to_follower, take(vmin, fi)))
+    blocking = scatter_min(jnp.ones((n,), jnp.int32), jnp.where(asks, fi, n), jnp.zeros((n,), jnp.int32)) == 0
+    return MergeAdvice(advice=advice, blocking_follower=blocking)
+
+
+def patch_speed(d: DriverParams, v_next, advice):
+    """LC2013 ``_patchSpeed``: the lowest usable advice at or below ``v_next`` (vMax), blended by the
+    cooperative-speed weight; ``v_next`` where there is none."""
+    weight = jnp.clip(jnp.where(d.lc_cooperative_speed < 0, d.lc_cooperative, d.lc_cooperative_speed), 0.0, 1.0)
+    return jnp.where(advice <= v_next, weight * advice + (1.0 - weight) * v_next, v_next)

@@ -42,7 +42,9 @@ from sumo_validate.settings import SumoSettings
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"
 SHIFT = 1500.0              # m, the scene road is the config's road moved this far downstream
 RELEASE_BEFORE_MP = 50.0    # m, stream vehicles are scripted until this far before the merging point
-MERGER_LEAD_IN = 20.0       # m, a moving merger starts this far before the merging point
+MERGER_LEAD_IN = 20.0       # m, a moving merger starts this far before the merging point ...
+RELEASE_INTO_LANE = 0.05    # m, ... and is released this far into the acceleration lane (not on the edge
+                            # boundary, where SUMO still has it on the ramp and zmerge already beside lane 1)
 EXIT_EXTRA = 400.0          # m, the exit stretch is this much longer (room for the stream's head)
 SCENE_DURATION = 60.0       # s
 FOLLOWER_WINDOW = 5.0       # s after the merge over which the new follower's braking is measured
@@ -113,8 +115,8 @@ def scene_setup(scene: Scene, cfg: Config):
     r, length = cfg.road, cfg.driver.length
     mp = r.merge_start
     if scene.merger_speed > 0:
-        xm0, release_t = mp - MERGER_LEAD_IN, MERGER_LEAD_IN / scene.merger_speed
-        xm_release, lane_m = mp, 0
+        xm0, release_t = mp - MERGER_LEAD_IN + RELEASE_INTO_LANE, MERGER_LEAD_IN / scene.merger_speed
+        xm_release, lane_m = mp + RELEASE_INTO_LANE, 0
     else:
         xm0, release_t, xm_release, lane_m = mp + scene.standing_x, 0.0, mp + scene.standing_x, 0
     spacing = scene.gap + length

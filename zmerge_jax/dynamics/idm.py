@@ -56,10 +56,12 @@ def follow_speed(p: DriverParams, v, gap, v_leader, has_leader, v0, s0, dt, free
 def stop_speed(p: DriverParams, v, gap, v0, dt, free=None):
     """stopSpeed at a lane end ``gap`` ahead: a standing leader with no minGap; 0 below 1 cm.
 
-    Also capped at ``gap / dt`` so that a vehicle never passes the lane end (SUMO does not let a
+    Also capped at ``(gap - 1 cm) / dt`` (the 1 cm keeps float32 rounding of ``x + v dt`` from carrying it
+    past the end) so that a vehicle never passes the lane end (SUMO does not let a
     vehicle run off a dead end; the IDM term alone lets a standing vehicle creep on at gap > 1 cm).
     """
-    v_idm = jnp.minimum(idm_speed(p, v, gap, 0.0, v0, 0.0, dt, free), jnp.maximum(gap, 0.0) / dt)
+    v_idm = jnp.minimum(idm_speed(p, v, gap, 0.0, v0, 0.0, dt, free),
+                        jnp.maximum(gap - LANE_END_STOP_GAP, 0.0) / dt)
     return jnp.where(gap < LANE_END_STOP_GAP, 0.0, v_idm)
 
 

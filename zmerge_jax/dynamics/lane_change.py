@@ -147,6 +147,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     # --- safety and one change per gap ---------------------------------------------------------
     safe_left = lead_ok_l & foll_ok_l
     safe_right = is_safe(params, veh, r_lead, r_foll)
+    blocked_now = hv & strategic_go & ~safe_left
+    lc_advice = jnp.minimum(advice.advice, strategic.slow_down_for_blocked(params, veh, blocked_now, r_lead, v0, free))
     go_left = hv & want_left & safe_left
     go_right = hv & want_right & safe_right
     direction = jnp.where(go_left, 1, jnp.where(go_right, -1, 0)).astype(jnp.int32)
@@ -174,6 +176,6 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
         keep_right=jnp.where(changed | ~veh.active, zero, keep_right),
         merge_blocked=blocked,
         lookahead_speed=jnp.where(changed | ~veh.active, zero, lookahead),
-        lc_advice=jnp.where(changed | ~veh.active, jnp.inf, advice.advice),
+        lc_advice=jnp.where(changed | ~veh.active, jnp.inf, lc_advice),
     )
 

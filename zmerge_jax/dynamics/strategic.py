@@ -26,6 +26,9 @@ its leader and follower in lane 1.
 - **Patch speed**: every vehicle takes the lowest advice within ``[max(0, v - decel dt), vMax]`` (vMax:
   its car-following speed), blended ``lc_cooperative_speed x advice + (1 - lc_cooperative_speed) x vMax``;
   advice outside that range is ignored (so a follower never brakes harder than ``decel`` for a merger).
+- **slowDownForBlocked**: a lane-1 vehicle on the merging zone slower than ``decel`` (m/s, as SUMO compares)
+  follows the blocked merger just ahead of it on the acceleration lane (and the most downstream one) as if
+  it were in its own lane: slow queues let standing mergers in.
 - A lane-1 vehicle that is asked as a blocking follower changes left to make room where it can
   (cooperative change; ``lane_change.py``), unless that is more inconvenient than ``lc_cooperative``.
 
@@ -185,6 +188,28 @@ def merge_advice(params: SimParams, veh: VehicleState, urgent, remaining, left_s
     advice = scatter_min(advice, jnp.where(asks | keep_behind, fi, n), usable(to_follower, take(vmin, fi)))
     blocking = scatter_min(jnp.ones((n,), jnp.int32), jnp.where(asks, fi, n), jnp.zeros((n,), jnp.int32)) == 0
     return MergeAdvice(advice=advice, blocking_follower=blocking)
+
+
+def slow_down_for_blocked(params: SimParams, veh: VehicleState, blocked, right_lead: Neighbour, v0, free):
+    """LC2013 ``slowDownForBlocked``: a slow lane-1 vehicle on the merging zone follows the blocked merger
+    just ahead of it on the acceleration lane, and the most downstream blocked one, as if they were in its
+    lane (``POSITION_EPS`` closer), while it is slower than ``decel`` (in m/s, as SUMO compares them).
+
+    ``blocked``: mergers that want to change and are blocked this step; ``right_lead``: each slot's nearest
+    vehicle ahead on the lane to its right. Returns the advised speeds (inf: none)."""
+    d, road = params.driver, params.road
+    dt = params.sim.step_length
+    x, v = veh.x, veh.v
+    slow = veh.active & (veh.lane == 1) & (x > road.merge_start) & (v < d.decel)
+    first = jnp.argmax(jnp.where(blocked, x, -jnp.inf))
+    candidates = ((take(blocked, jnp.maximum(right_lead.slot, 0)) & right_lead.exists, jnp.maximum(right_lead.slot, 0)),
+                  (jnp.any(blocked) & (x[first] > x), jnp.broadcast_to(first, x.shape)))
+    advice = jnp.full(x.shape, jnp.inf)
+    for ok, b in candidates:
+        gap = take(x, b) - d.length - x - veh.min_gap
+        v_sd = _follow(d, v, gap - POSITION_EPS, take(v, b), v0, veh.min_gap, dt, free)
+        advice = jnp.where(slow & ok & (gap > POSITION_EPS), jnp.minimum(advice, v_sd), advice)
+    return jnp.where(advice >= min_next_speed(d, v, dt) - 1e-6, advice, jnp.inf)
 
 
 def patch_speed(d: DriverParams, v_next, advice):

@@ -237,6 +237,7 @@ def main(argv=None) -> int:
                         help="mainline demand factors (cells run in this order)")
     parser.add_argument("--ramp", type=float, nargs="+", default=list(RAMP_FACTORS), help="ramp demand factors")
     parser.add_argument("--before", default=None, help="a fast.json of another run (the model before) to compare")
+    parser.add_argument("--fast", default=None, help="reuse this fast.json (of the same config) instead of running")
     parser.add_argument("--sumo-only", action="store_true")
     parser.add_argument("--fast-only", action="store_true", help="only the fast simulator (writes fast.json)")
     parser.add_argument("--markdown", default=None, help="also write the table here")
@@ -250,13 +251,16 @@ def main(argv=None) -> int:
         parser.error("--mainline and --ramp factors must be > 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    fast = None
-    if not args.sumo_only:
+    fast = json.loads(Path(args.fast).read_text()) if args.fast else None
+    if fast is None and not args.sumo_only:
         fast = fast_grid(load_config(args.config), args.envs, args.fast_seed, grid)
         (out / "fast.json").write_text(json.dumps(fast, indent=2, default=float))
     if args.fast_only:
         return 0
     sumo = sumo_grid(args.config, seeds, out, grid, workers=args.workers)
+    missing = [name for name in sumo if fast is not None and name not in fast]
+    if missing:
+        parser.error(f"--fast {args.fast} has no cells {missing}")
     if fast is None:
         return 0
     fast = {name: fast[name] for name in sumo}

@@ -1,6 +1,6 @@
 """Merge scenes: one ramp vehicle and a scripted lane-1 stream, the same in zmerge_jax and in SUMO.
 
-    python -m sumo_validate.parity scenes [--json] [--only NAME ...]
+    python -m sumo_validate.parity scenes [--json] [--only NAME ...] [--markdown F [--before JSON]]
 
 Each scene is deterministic (no random arrivals, every vehicle placed by hand) and plays on the config's
 road with one mainline lane (``road.mainline_lanes=1``) shifted ``SHIFT`` m downstream and a longer exit
@@ -322,16 +322,42 @@ def report(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _compact(o: dict) -> str:
+    return " ".join(_fmt(o).split())
+
+
+def markdown(result: dict, before: dict | None = None) -> str:
+    """The scenes as a table: SUMO's outcome, the fast model's (``before`` -> now where given), agreement."""
+    prior = {r["scene"]["name"]: r for r in (before or {}).get("scenes", [])}
+    head = "| scene | u, m/s | gap, m | merger, m/s | SUMO | " + ("fast before | " if prior else "") + \
+        "fast | agree |"
+    lines = [head, "|---|---:|---:|---:|---|" + ("---|" if prior else "") + "---|---|"]
+    for r in result["scenes"]:
+        sc = r["scene"]
+        cells = [sc["name"], f"{sc['stream_speed']:g}", f"{sc['gap']:g}", f"{sc['merger_speed']:g}", _compact(r["sumo"])]
+        if prior:
+            p = prior.get(sc["name"])
+            cells.append(_compact(p["zmerge"]) + (" (agrees)" if p["agree"] else "") if p else "-")
+        cells += [_compact(r["zmerge"]), "yes" if r["agree"] else "no"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sumo_validate.scenes", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG))
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--markdown", default=None, help="also write the table here")
+    parser.add_argument("--before", default=None, help="a --json output of another model, shown beside")
     parser.add_argument("--only", nargs="*", default=None, help="scene names (default: all)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="key=value config override")
     args = parser.parse_args(argv)
     result = run(args.config, tuple(args.overrides), args.only)
     print(json.dumps(result, indent=2, default=float) if args.json else report(result))
+    if args.markdown:
+        before = json.loads(Path(args.before).read_text()) if args.before else None
+        Path(args.markdown).write_text(markdown(result, before))
     return 0
 
 

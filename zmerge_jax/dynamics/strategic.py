@@ -21,7 +21,7 @@ its leader and follower in lane 1.
   follower is asked to (a) let it cut in while it is ``HELP_OVERTAKE`` faster and will open the gap in the
   remaining time, (b) brake (at most ``decel``) to follow the merger where braking for one second would open
   a secure gap, (c) brake at ``decel`` where the gap will open within the remaining time, or else (d) keep
-  its speed (no faster than the merger + ``HELP_OVERTAKE``) and pass, while the merger slows to let it pass.
+  its speed (or the merger's + ``HELP_OVERTAKE`` where that is higher) and pass, while the merger slows to let it pass.
   Blocked only by the leader, it asks the follower for a safe following speed behind it.
 - **Patch speed**: every vehicle takes the lowest advice within ``[max(0, v - decel dt), vMax]`` (vMax:
   its car-following speed), blended ``lc_cooperative_speed x advice + (1 - lc_cooperative_speed) x vMax``;

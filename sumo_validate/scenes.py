@@ -153,7 +153,6 @@ def run_zmerge(scenes, cfg: Config):
     sim, params = Simulator.from_config(cfg)
     n = sim.num_slots
     setups = [scene_setup(s, cfg) for s in scenes]
-    steps = setups[0][3].shape[0]
     states, speeds, masks = [], [], []
     for x0, v0, lane0, speed, mask in setups:
         kk = x0.shape[0]

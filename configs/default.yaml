@@ -14,7 +14,9 @@ traffic:
   ramp_flow: 900.0          # veh/h on the ramp, Poisson
   penetration_rate: 0.6     # share of AVs among arrivals
   max_vehicles: 128         # vehicle slots per environment
+  depart_speed: max         # insertion: max (highest safe speed) | desired (only at the desired speed, once safe)
 driver:                     # SUMO defaults for IDM; LC2013-like lane changing
+  model: idm                # car following of human drivers: idm | krauss (SUMO's default, dawdling sigma)
   accel: 2.6
   decel: 4.5
   emergency_decel: 9.0
@@ -35,6 +37,7 @@ driver:                     # SUMO defaults for IDM; LC2013-like lane changing
   keep_right_acceptance_time: 7.0
   overtake_right: false
   congested_speed: 16.6667
+  sigma: 0.5                # Krauss dawdling (driver.model=krauss only; SUMO's default)
 sim:
   step_length: 0.1
   collision_min_gap_factor: 0.0   # physical overlap (SUMO --collision.mingap-factor 0)

@@ -16,8 +16,10 @@ lane count and connection is checked against the config (``NetworkError`` otherw
 
 Demand: one Poisson flow per lane (``period="exp(rate)"``, rate = flow / 3600 per second) with explicit
 ``departLane``, ``departSpeed`` and ``departPos``; its vehicles draw their type from a ``vTypeDistribution``
-of ``av`` (probability = penetration rate) and ``hv``, both IDM with the config's driver values and
-``speedDev="0"``. The files go to ``<cache>/<hash>/`` where the hash covers everything they are made of.
+of ``av`` (probability = penetration rate) and ``hv``, both with the config's car-following model
+(``driver.model``: IDM, or Krauss with ``sigma``), its driver values and ``speedDev="0"``; ``departSpeed`` is
+``traffic.depart_speed`` (``max`` or ``desired``) unless ``SumoSettings.depart_speed`` names another. The files
+go to ``<cache>/<hash>/`` where the hash covers everything they are made of.
 """
 from __future__ import annotations
 
@@ -153,11 +155,17 @@ def _write_network(cfg: Config, settings: SumoSettings, out: Path) -> None:
                            f"{(done.stderr or done.stdout).strip()[-2000:]}")
 
 
+CAR_FOLLOW_MODELS = {"idm": "IDM", "krauss": "Krauss"}  # driver.model -> SUMO carFollowModel
+
+
 def vtype_attributes(cfg: Config) -> str:
-    """The IDM / LC2013 attributes of both vTypes, from ``cfg.driver`` (speedDev 0: no random speed factors)."""
+    """The car-following / LC2013 attributes of both vTypes, from ``cfg.driver`` (speedDev 0: no random speed
+    factors): IDM with its ``delta``, or Krauss with its dawdling ``sigma``."""
     d = cfg.driver
-    return (f'carFollowModel="IDM" accel="{d.accel}" decel="{d.decel}" emergencyDecel="{d.emergency_decel}" '
-            f'tau="{d.tau}" minGap="{d.min_gap}" delta="{d.delta}" length="{d.length}" maxSpeed="{d.max_speed}" '
+    model = (f'carFollowModel="Krauss" sigma="{d.sigma}"' if d.model == "krauss"
+             else f'carFollowModel="IDM" delta="{d.delta}"')
+    return (f'{model} accel="{d.accel}" decel="{d.decel}" emergencyDecel="{d.emergency_decel}" '
+            f'tau="{d.tau}" minGap="{d.min_gap}" length="{d.length}" maxSpeed="{d.max_speed}" '
             f'speedFactor="{d.speed_factor}" speedDev="0" laneChangeModel="LC2013" lcAssertive="{d.lc_assertive}" '
             f'lcSpeedGain="{d.lc_speed_gain}" lcKeepRight="{d.lc_keep_right}" lcCooperative="{d.lc_cooperative}"')
 
@@ -166,6 +174,7 @@ def _write_routes(cfg: Config, settings: SumoSettings, out: Path, duration: floa
     t = cfg.traffic
     pr = t.penetration_rate
     attrs = vtype_attributes(cfg)
+    depart_speed = settings.depart_speed or t.depart_speed
     lines = ["<routes>", f'  <vTypeDistribution id="{MIXED_TYPE}">',
              f'    <vType id="{AV_TYPE}" probability="{pr}" color="0,0.6,1" {attrs}/>',
              f'    <vType id="{HV_TYPE}" probability="{1.0 - pr}" color="1,1,0" {attrs}/>',
@@ -179,7 +188,7 @@ def _write_routes(cfg: Config, settings: SumoSettings, out: Path, duration: floa
             continue
         lines.append(f'  <flow id="{flow_id}" type="{MIXED_TYPE}" route="r_{edge}" begin="0" end="{duration}" '
                      f'period="exp({per_hour / SECONDS_PER_HOUR!r})" departLane="{lane}" '
-                     f'departSpeed={quoteattr(settings.depart_speed)} departPos={quoteattr(settings.depart_pos)}/>')
+                     f'departSpeed={quoteattr(depart_speed)} departPos={quoteattr(settings.depart_pos)}/>')
     lines.append("</routes>\n")
     (out / "merge.rou.xml").write_text("\n".join(lines))
 

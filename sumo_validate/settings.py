@@ -35,7 +35,7 @@ class SumoSettings:
     cache_dir: str = ""              # where built scenarios are kept; "" = $ZMERGE_SUMO_CACHE or ~/.cache/zmerge/sumo
     collision_action: str = "remove"  # --collision.action; zmerge removes colliding vehicles
     time_to_teleport: float = -1.0   # --time-to-teleport, s; -1 = never (zmerge does not teleport stuck vehicles)
-    depart_speed: str = "max"        # departSpeed of every flow (zmerge inserts at SUMO's "max" rule)
+    depart_speed: str = ""           # departSpeed of every flow; "" = the config's traffic.depart_speed (max | desired)
     depart_pos: str = "base"         # departPos: back bumper at the lane start, as zmerge inserts
     av_speed_mode: int = 32          # speedMode of a controlled AV: all checks off, setSpeed applied exactly
     av_lane_change_mode: int = 0     # laneChangeMode of an AV whose lane changes the agent chooses
@@ -45,8 +45,9 @@ class SumoSettings:
     def __post_init__(self):
         if self.collision_action not in COLLISION_ACTIONS:
             raise SettingsError(f"collision_action = {self.collision_action!r}; allowed: {', '.join(COLLISION_ACTIONS)}")
-        if self.depart_speed not in DEPART_SPEEDS:
-            raise SettingsError(f"depart_speed = {self.depart_speed!r}; allowed: {', '.join(DEPART_SPEEDS)}")
+        if self.depart_speed and self.depart_speed not in DEPART_SPEEDS:
+            raise SettingsError(f"depart_speed = {self.depart_speed!r}; allowed: \"\" (traffic.depart_speed), "
+                                f"{', '.join(DEPART_SPEEDS)}")
         if not (self.time_to_teleport == -1.0 or self.time_to_teleport > 0):
             raise SettingsError(f"time_to_teleport = {self.time_to_teleport}; allowed: -1 (never) or > 0 s")
         if not 0 <= self.av_speed_mode < 2 ** 7:

@@ -25,3 +25,54 @@ def test_idm_platoon_with_a_scripted_leader_matches_sumo(tmp_path):
     assert result["min_follower_speed_sumo"] < 11.0  # the followers really brake with the leader (25 -> 10 m/s)
     assert result["max_dx_overall_m"] < 0.02, result["max_dx_m"]
     assert result["max_dv_overall_mps"] < 1e-3, result["max_dv_mps"]
+
+
+def test_krauss_platoon_at_sigma_0_matches_sumo(tmp_path):
+    """SUMO's default Krauss without dawdling: the same float32 tolerances as IDM."""
+    cfg = load_config(DEFAULT_CONFIG, ["driver.model=krauss", "driver.sigma=0.0"])
+    result = platoon(cfg, duration=30.0, settings=SumoSettings(cache_dir=str(tmp_path)))
+    assert result["min_follower_speed_sumo"] < 11.0
+    assert result["max_dx_overall_m"] < 0.02, result["max_dx_m"]
+    assert result["max_dv_overall_mps"] < 1e-3, result["max_dv_mps"]
+
+
+def test_krauss_dawdling_at_sumo_default_sigma_matches_in_distribution(tmp_path):
+    """sigma 0.5 (SUMO's default): 20 SUMO seeds beside 20 dawdling keys. Per follower, the final position and
+    the mean speed over the run must not be told apart by a two-sample Kolmogorov-Smirnov test at the 1 %
+    level (8 tests: a false alarm with probability < 8 %), their means must agree within 3 standard errors, and
+    dawdling must be visible (every follower ends > 0.2 m behind its sigma-0 position, > 3 run-to-run stds)."""
+    from sumo_validate.parity import platoon_dawdling
+    cfg = load_config(DEFAULT_CONFIG, ["driver.model=krauss"])
+    result = platoon_dawdling(cfg, seeds=20, settings=SumoSettings(cache_dir=str(tmp_path)))
+    assert result["sigma"] == 0.5 and len(result["followers"]) == 4
+    for row in result["followers"]:
+        for name in ("final_x", "mean_speed"):
+            assert row[f"{name}_p"] > 0.01, row
+            se = (row[f"{name}_sumo_std"] ** 2 / 20 + row[f"{name}_zmerge_std"] ** 2 / 20) ** 0.5
+            assert abs(row[f"{name}_sumo_mean"] - row[f"{name}_zmerge_mean"]) < 3 * se, row
+        assert row["final_x_lag_behind_sigma0_m"] > max(0.2, 3 * row["final_x_sumo_std"]), row
+
+
+@pytest.mark.parametrize("model, depart", [("idm", "max"), ("idm", "desired"), ("krauss", "max"),
+                                           ("krauss", "desired")])
+def test_insertion_rule_and_inflow_match_sumo(tmp_path, model, depart):
+    """Every insertion SUMO made in 60 s of the default demand (PR 0) is allowed by the fast simulator's rule on
+    the same tail, at SUMO's speed within 0.01 m/s (float32), and at least 99 % of the steps SUMO held a lane's
+    waiting vehicles back the rule holds them too. "desired" inserts at the desired speed only, in both. In
+    distribution (1 SUMO seed, 8 fast-simulator roads) the median inserted speed agrees within 1 m/s and the
+    smallest insertion gap within 0.5 m; the IDM inflow within 10 % (Krauss traffic: see docs/model.md)."""
+    from sumo_validate.parity import insertion
+    cfg = load_config(DEFAULT_CONFIG, [f"driver.model={model}", f"traffic.depart_speed={depart}"])
+    result = insertion(cfg, seeds=1, envs=8, duration=60.0, settings=SumoSettings(cache_dir=str(tmp_path)))
+    ev, sumo, fast = result["events"], result["sumo"], result["zmerge"]
+    assert ev["sumo_insertions"] > 50 and ev["sumo_holds"] > 50, ev  # both kinds of event really happen
+    assert ev["allowed_share"] == 1.0 and ev["max_speed_diff_mps"] < 0.01, ev
+    assert ev["held_share"] >= 0.99, ev
+    if depart == "desired":
+        assert sumo["at_desired_share"] == 1.0 and fast["at_desired_share"] == 1.0
+    else:
+        assert sumo["speed_min"] < 5.0  # the backlog makes SUMO insert below the desired speed
+    assert abs(sumo["speed_quartiles"][1] - fast["speed_quartiles"][1]) < 1.0, (sumo, fast)
+    assert abs(sumo["gap_min"] - fast["gap_min"]) < 0.5, (sumo, fast)
+    if model == "idm":
+        assert abs(sumo["inflow_veh_per_h"] / fast["inflow_veh_per_h"] - 1.0) < 0.10, (sumo, fast)

@@ -119,6 +119,8 @@ def cmd_eval(args) -> int:
 
 COMPARISON_ROWS = (
     ("ramp success rate, %", "ramp_success_rate_pct", "{:.1f}"),
+    ("ramp served (merged), veh/h per env", "ramp_served_veh_per_h", "{:.0f}"),
+    ("ramp arrivals waiting at the end, %", "ramp_waiting_share_pct", "{:.1f}"),
     ("average speed, m/s", "average_speed_mps", "{:.2f}"),
     ("AV average speed, m/s", "av_average_speed_mps", "{:.2f}"),
     ("AV collision rate, %", "av_collision_rate_pct", "{:.2f}"),
@@ -220,6 +222,9 @@ def format_summary(summary: dict) -> str:
         ("AV average speed", f"{summary['av_average_speed_mps']:.2f} m/s"),
         ("collisions", f"{summary['collisions']:.0f} vehicles; AV collision rate {summary['av_collision_rate_pct']:.2f} %"),
         ("ramp success rate", f"{summary['ramp_success_rate_pct']:.1f} % of {summary['ramp_resolved']:.0f} resolved"),
+        ("ramp served; still waiting", f"{summary['ramp_served_veh_per_h']:.0f} veh/h per env merged; "
+                                       f"{summary['ramp_waiting_share_pct']:.1f} % of {summary['ramp_arrivals']:.0f} "
+                                       "arrivals at the end"),
         ("queue, acceleration lane", f"{summary['queue_accel_lane_mean']:.2f} vehicles"),
         ("queue, pre-merging mainline", f"{summary['queue_premerge_mean']:.2f} vehicles"),
         ("queue, on-ramp", f"{summary['queue_ramp_mean']:.2f} vehicles"),

@@ -65,6 +65,10 @@ class RoadConfig:
                 f"{key}.merge_start ({self.merge_start}) so the ramp starts at x >= 0")
 
 
+DEPART_SPEEDS = ("max", "desired")
+DRIVER_MODELS = ("idm", "krauss")
+
+
 @dataclass(frozen=True)
 class TrafficConfig:
     """Demand: Poisson arrivals per lane and the AV share."""
@@ -73,11 +77,22 @@ class TrafficConfig:
     ramp_flow: float = _f(900.0, 0.0, 20000.0, doc="arrivals on the ramp, veh/h")
     penetration_rate: float = _f(0.6, 0.0, 1.0, doc="probability that an arriving vehicle is an AV")
     max_vehicles: int = _f(128, 8, 4096, doc="vehicle slots per environment (static)")
+    depart_speed: str = field(default="max", metadata=dict(
+        doc="insertion speed: max (the highest safe speed behind the lane's last vehicle, SUMO departSpeed=\"max\") "
+            "| desired (only at the desired speed, and only once that is safe, SUMO departSpeed=\"desired\")"))
+
+    def check(self, key: str) -> None:
+        if self.depart_speed not in DEPART_SPEEDS:
+            raise ConfigError(f"{key}.depart_speed = {self.depart_speed!r}; allowed: {', '.join(DEPART_SPEEDS)}")
 
 
 @dataclass(frozen=True)
 class DriverConfig:
-    """Human driver: SUMO's IDM (MSCFModel_IDM) and an LC2013-like lane-change model."""
+    """Human driver: SUMO's IDM (MSCFModel_IDM) or Krauss (MSCFModel_Krauss) and an LC2013-like lane-change model."""
+
+    model: str = field(default="idm", metadata=dict(
+        doc="car-following model of human drivers: idm (SUMO's IDM) | krauss (SUMO's default Krauss, with dawdling "
+            "driver.sigma); AVs that an agent does not drive follow it too"))
 
     accel: float = _f(2.6, 0.0, 20.0, lo_open=True, doc="IDM maximum acceleration a, m/s^2")
     decel: float = _f(4.5, 0.0, 20.0, lo_open=True, doc="IDM comfortable deceleration b, m/s^2")
@@ -99,6 +114,12 @@ class DriverConfig:
     keep_right_acceptance_time: float = _f(7.0, 0.0, 100.0, lo_open=True, doc="time gap ahead on the right lane counted as free, s")
     overtake_right: bool = _f(False, doc="allow passing slower left-lane leaders on the right")
     congested_speed: float = _f(16.6667, 0.0, 100.0, doc="below this speed (60 km/h) passing on the right is allowed (SUMO), m/s")
+    sigma: float = _f(0.5, 0.0, 1.0, doc="Krauss dawdling (SUMO sigma): each step the speed drops by up to sigma x "
+                      "accel x dt at random (driver.model=krauss only; SUMO's default 0.5)")
+
+    def check(self, key: str) -> None:
+        if self.model not in DRIVER_MODELS:
+            raise ConfigError(f"{key}.model = {self.model!r}; allowed: {', '.join(DRIVER_MODELS)}")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,10 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
   it merges (success), when it first stops on the acceleration lane (failure, even if it merges later)
   or when a collision removes it before or in its merge step (failure); one still moving on lane 0 at
   the end is unresolved and not counted;
+- beside it, so that starving the ramp cannot look successful (``ramp_demand_metrics``): ramp vehicles
+  served (merged onto lane 1) and merged successfully per simulated hour, the share of ramp arrivals still
+  waiting at the end (on lane 0 unresolved, or never inserted), and successful merges as a share of all
+  ramp arrivals;
 - queue length: the number of consecutive vehicles below ``queue_speed`` counted upstream from the
   most downstream vehicle of a zone; the acceleration lane (lane 0, merge_start..accel_lane_end) and the
   mainline in the pre-merging zone (warmup_end..merge_start, summed over the mainline lanes); also
@@ -82,7 +86,36 @@ def step_metrics(params: SimParams, prev: SimState, state: SimState, events: Ste
     out.update({k: sum_totals[i] for i, k in enumerate(sums)})
     out.update(queue_accel=accel_q, queue_premerge=pre_q, queue_ramp=ramp_q, backlog=jnp.sum(state.backlog))
     out.update(counter_increments(prev, state))
+    out.update(ramp_demand_metrics(state, events))
     return out
+
+
+def ramp_demand_metrics(state: SimState, events: StepEvents) -> dict:
+    """One step's ramp demand: arrivals on the ramp (into its backlog), ramp vehicles still waiting on the road
+    (on lane 0, neither merged, stopped nor collided: unresolved) and in the insertion backlog."""
+    veh = state.vehicles
+    unresolved = veh.active & veh.from_ramp & (veh.lane == 0) & ~veh.stopped
+    return dict(ramp_arrivals=events.arrivals[0], ramp_unresolved=jnp.sum(unresolved.astype(jnp.int32)),
+                ramp_backlog=state.backlog[0])
+
+
+def ramp_demand_summary(series: dict, counts: dict, hours: float) -> dict:
+    """Served per hour and still waiting at the end, from ``ramp_demand_metrics`` series (summed over
+    environments) and the run's counter totals; the share refers to runs from an empty road without resets."""
+    arrivals = float(np.sum(series["ramp_arrivals"]))
+    waiting = float(series["ramp_unresolved"][-1] + series["ramp_backlog"][-1])
+
+    def ratio(a, b, scale=1.0):
+        return float(scale * a / b) if b > 0 else float("nan")
+
+    return {
+        "ramp_arrivals": arrivals,
+        "ramp_waiting_end": waiting,
+        "ramp_waiting_share_pct": ratio(waiting, arrivals, 100.0),
+        "ramp_served_veh_per_h": ratio(counts["ramp_merged"], hours),
+        "ramp_success_veh_per_h": ratio(counts["ramp_success"], hours),
+        "ramp_success_of_arrivals_pct": ratio(counts["ramp_success"], arrivals, 100.0),
+    }
 
 
 COUNT_PREFIX = "count_"
@@ -105,7 +138,7 @@ def summarize(series: dict, num_envs: int, num_steps: int, step_length: float) -
     def ratio(a, b, scale=1.0):
         return float(scale * a / b) if b > 0 else float("nan")
 
-    return {
+    out = {
         "envs": num_envs,
         "steps": num_steps,
         "simulated_hours": hours,
@@ -130,6 +163,9 @@ def summarize(series: dict, num_envs: int, num_steps: int, step_length: float) -
         "mean_abs_jerk_mps3": ratio(s["jerk_sum"].sum(), s["jerk_count"].sum()),
         "lane_changes_per_veh": ratio(c["lane_changes"], c["inserted"]),
     }
+    if "ramp_arrivals" in s:
+        out.update(ramp_demand_summary(s, c, hours))
+    return out
 
 
 def summarize_agents(series: dict) -> dict:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from zmerge_jax import compaction
 from zmerge_jax.config import Config
-from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics import idm, krauss
 from zmerge_jax.dynamics.gather import scatter_min, take
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
@@ -37,13 +37,16 @@ class Simulator:
     view_min_envs: int = 64
     large_share: float = 0.125
     block_envs: int = 0     # ``ChunkedRollout``: environments per block of a chunk (0: all at once)
+    driver_model: str = "idm"   # driver.model: the human drivers' car following (idm | krauss)
+    depart_speed: str = "max"   # traffic.depart_speed: insertion at the highest safe speed or only at the desired one
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
         c = cfg.sim
         sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes, view_slots=c.view_slots,
                   small_view_slots=c.small_view_slots,
-                  view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs)
+                  view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs,
+                  driver_model=cfg.driver.model, depart_speed=cfg.traffic.depart_speed)
         if cfg.road.length + 50.0 > sim.layout.max_x:
             raise ValueError(f"road.length {cfg.road.length} too long for the packed keys (max {sim.layout.max_x:.0f} m)")
         return sim, make_params(cfg)
@@ -66,7 +69,8 @@ class Simulator:
 
     def view_of(self, view_slots: int) -> "Simulator":
         """The simulator of a compacted view of ``view_slots`` slots, with this road's key layout."""
-        return Simulator(num_slots=view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots)
+        return Simulator(num_slots=view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots,
+                         driver_model=self.driver_model, depart_speed=self.depart_speed)
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: SimParams) -> SimState:
@@ -118,10 +122,12 @@ class Simulator:
                              counters=state.counters.replace(inserted=jnp.asarray(k, jnp.int32)))
 
     # ----------------------------------------------------------------------------------------------
-    def plan_speeds(self, params: SimParams, veh: VehicleState, sorted_keys, control: VehicleControl):
+    def plan_speeds(self, params: SimParams, veh: VehicleState, sorted_keys, control: VehicleControl,
+                    key: jax.Array | None = None):
         """Next speed of every slot from the current state (SUMO planMove + finalizeSpeed).
 
         Returns ``(v_next, leader, follower)``, the own-lane neighbours being those of ``sorted_keys``.
+        ``key``: the dawdling draws of ``driver_model="krauss"`` (unused by IDM).
         """
         d, road = params.driver, params.road
         dt = params.sim.step_length
@@ -140,15 +146,23 @@ class Simulator:
         def speed_of(nb):
             return take(veh.v, jnp.maximum(nb.slot, 0))
 
-        v_follow = idm.follow_speed(d, v, gap_to(lead), speed_of(lead), lead.exists, v0, veh.min_gap, dt, free)
-        v_stop = jnp.where(lane == 0, idm.stop_speed(d, v, road.accel_lane_end - x, v0, dt, free), jnp.inf)
+        use_krauss = self.driver_model == "krauss"  # static: one model is compiled
+
+        def follow_speed(v_ego, gap, v_leader, has_leader, s0, free_ego):
+            if use_krauss:
+                return krauss.follow_speed(d, v_ego, gap, v_leader, has_leader, s0, dt)
+            return idm.follow_speed(d, v_ego, gap, v_leader, has_leader, v0, s0, dt, free_ego)
+
+        v_follow = follow_speed(v, gap_to(lead), speed_of(lead), lead.exists, veh.min_gap, free)
+        lane_end = road.accel_lane_end - x
+        v_stop = jnp.where(lane == 0, krauss.stop_speed(d, v, lane_end, dt) if use_krauss
+                           else idm.stop_speed(d, v, lane_end, v0, dt, free), jnp.inf)
         comfortable = v - d.decel * dt
 
         # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
         # A blocked merger does the same to slot in behind its target-lane leader once that one is ahead
         # (not while the two are side by side), braking at most comfortably.
-        v_left = jnp.maximum(idm.follow_speed(d, v, gap_to(l_lead), speed_of(l_lead), True, v0, veh.min_gap, dt, free),
-                             comfortable)
+        v_left = jnp.maximum(follow_speed(v, gap_to(l_lead), speed_of(l_lead), True, veh.min_gap, free), comfortable)
         no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed)
         follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & (no_pass | (veh.merge_blocked & (lane == 0)))
         v_advice = jnp.where(follow_left, v_left, jnp.inf)
@@ -160,13 +174,16 @@ class Simulator:
         asks = veh.merge_blocked & (lane == 0) & l_foll.exists & (d.lc_cooperative > 0)
         v_f = take(veh.v, f)
         gap_f = x - d.length - take(veh.x, f) - d.lc_cooperative_margin
-        v_yield = idm.follow_speed(d, v_f, gap_f, v, True, v0, take(veh.min_gap, f), dt, take(free, f))
+        v_yield = follow_speed(v_f, gap_f, v, True, take(veh.min_gap, f), take(free, f))
         v_yield = jnp.maximum(v_yield, v_f - d.lc_cooperative * d.decel * dt)
         v_coop = scatter_min(jnp.full((self.num_slots,), jnp.inf), jnp.where(asks, f, self.num_slots), v_yield)
         v_advice = jnp.minimum(v_advice, v_coop)
 
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
-        v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
+        if use_krauss:
+            v_next = krauss.finalize_speed(d, v, v_safe, v0, dt, key)
+        else:
+            v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
         v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)
         return jnp.where(veh.active, v_next, 0.0), lead, foll
 
@@ -194,7 +211,10 @@ class Simulator:
         veh = state.vehicles
 
         # 1. Movement (synchronous, Euler).
-        v_next, leader, follower = self.plan_speeds(params, veh, state.sorted_keys, control)
+        key_dawdle = None
+        if self.driver_model == "krauss":  # static; IDM draws nothing here, so its keys stay as they were
+            key, key_dawdle = jax.random.split(key)
+        v_next, leader, follower = self.plan_speeds(params, veh, state.sorted_keys, control, key_dawdle)
         x_next = jnp.where(veh.active, veh.x + v_next * dt, veh.x)
         accel = jnp.where(veh.active, (v_next - veh.v) / dt, 0.0)
         veh = veh.replace(x=x_next, v=v_next, accel=accel)
@@ -213,7 +233,7 @@ class Simulator:
         keys = compact(moved_keys, ~take(gone, layout.slot(moved_keys)) & (layout.lane(moved_keys) < self.num_lanes))
 
         # 2. Lane changes (once, after movement).
-        lc = lane_changes(params, layout, veh, keys, control)
+        lc = lane_changes(params, layout, veh, keys, control, self.driver_model)
         new_lane = veh.lane + lc.direction
         merged = veh.active & (veh.lane == 0) & (new_lane == 1)
         veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
@@ -224,7 +244,8 @@ class Simulator:
         key_arrive, key_type = jax.random.split(key)
         free = ~veh.active & ~state.vehicles.active
         veh, backlog, inserted, arrivals, next_id = insert_arrivals(
-            key_arrive, key_type, params, veh, state.backlog, state.next_id, state.step, self.num_lanes, free)
+            key_arrive, key_type, params, veh, state.backlog, state.next_id, state.step, self.num_lanes, free,
+            model=self.driver_model, depart_speed=self.depart_speed)
 
         # 4. Collision check after lane changes, on a fresh sort (kept for the next step).
         keys = sort_keys(layout, veh.active, veh.lane, veh.x)

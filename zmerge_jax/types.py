@@ -57,6 +57,7 @@ class DriverParams:
     keep_right_acceptance_time: jax.Array  # s
     overtake_right: jax.Array              # () 0/1
     congested_speed: jax.Array             # m/s
+    sigma: jax.Array                       # () Krauss dawdling (driver.model=krauss)
 
 
 @struct.dataclass

@@ -4,7 +4,9 @@ Each step every lane draws Poisson(flow / 3600 x dt) arrivals into its backlog (
 ``period="exp(rate)"`` flows do). At most one waiting vehicle per lane is inserted per step, with its
 back at the lane start, when the gap to the last vehicle of that lane is at least minGap; its speed is
 the largest v <= v0 with ``gap - s0 >= secure_gap(v, v_tail)``, so that IDM needs no more than its
-comfortable braking (SUMO ``departSpeed="max"``). A new vehicle is an AV with probability equal to
+comfortable braking (SUMO ``departSpeed="max"``; Krauss drivers: its safe speed, ``krauss.insertion_speed``).
+With ``traffic.depart_speed="desired"`` a vehicle enters only at the desired speed and waits until that is
+safe (SUMO ``departSpeed="desired"``; ``depart``). A new vehicle is an AV with probability equal to
 the penetration rate. A slot freed in this step is not reused before the next, so a slot never holds
 two vehicles within one step's events.
 """
@@ -13,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics import idm, krauss
 from zmerge_jax.dynamics.gather import materialize, take
 from zmerge_jax.road import lane_start
 from zmerge_jax.types import SimParams, VehicleState
@@ -79,9 +81,28 @@ def poisson(key, lam):
                         lambda k, r: jax.random.poisson(k, r, r.shape).astype(jnp.int32), key, lam)
 
 
+def depart(params: SimParams, gap, v_tail, has_tail, v0, model: str = "idm", depart_speed: str = "max"):
+    """(fits, speed): whether a waiting vehicle may enter behind a tail at bumper ``gap`` (speed ``v_tail``), and
+    at which speed. ``model`` (``driver.model``) decides the safe insertion speed; ``depart_speed``
+    (``traffic.depart_speed``, both static): ``"max"`` inserts at that speed once the gap covers minGap,
+    ``"desired"`` only where it reaches the desired speed v0, at v0 (SUMO departSpeed="desired": an unsafe
+    desired speed delays the insertion instead of lowering the speed)."""
+    d = params.driver
+    if model == "krauss":
+        speed = krauss.insertion_speed(d, gap, v_tail, has_tail, v0, params.sim.step_length)
+    else:
+        speed = insertion_speed(params, gap, v_tail, has_tail, v0)
+    fits = ~has_tail | (gap >= d.min_gap)
+    if depart_speed == "desired":
+        return fits & (speed >= v0), jnp.broadcast_to(v0, jnp.shape(speed))
+    return fits, speed
+
+
 def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, backlog, next_id, step,
-                    num_lanes: int, free):
-    """Draw arrivals, insert what fits into ``free`` slots; returns (veh, backlog, inserted, arrivals, next_id)."""
+                    num_lanes: int, free, model: str = "idm", depart_speed: str = "max"):
+    """Draw arrivals, insert what fits into ``free`` slots; returns (veh, backlog, inserted, arrivals, next_id).
+
+    ``model`` and ``depart_speed``: see ``depart``."""
     d, road, traffic = params.driver, params.road, params.traffic
     n = veh.x.shape[-1]
     lanes = jnp.arange(num_lanes, dtype=jnp.int32)
@@ -101,8 +122,8 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
     gap = take(veh.x, tail) - d.length - front
     v0 = idm.desired_speed(d, road.speed_limit)
     # (L,) stored once: the unrolled iteration is a long chain that XLA would otherwise recompute per slot.
-    speed = materialize(insertion_speed(params, gap, take(veh.v, tail), has_tail, v0))
-    fits = ~has_tail | (gap >= d.min_gap)
+    fits, speed = depart(params, gap, take(veh.v, tail), has_tail, v0, model, depart_speed)
+    speed = materialize(speed)
     want = (backlog > 0) & fits
 
     # The k-th inserting lane takes the k-th free slot (the lowest slot of that free rank).

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from zmerge_jax.dynamics import idm
+from zmerge_jax.dynamics import idm, krauss
 from zmerge_jax.dynamics.gather import scatter_max, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, lane_neighbours, restrict
 from zmerge_jax.road import lanes_adjacent
@@ -55,22 +55,27 @@ def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbou
     return jnp.clip(veh.v + acc * d.speed_gain_lookahead, 0.0, v0)
 
 
-def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour):
-    """LC2013's gap test against the target-lane leader and follower (gaps exclude minGap)."""
+def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour, model: str = "idm"):
+    """LC2013's gap test against the target-lane leader and follower (gaps exclude minGap); the secure gap is
+    the car-following model's (``model``, static: ``driver.model``)."""
     d = params.driver
+    dt = params.sim.step_length
+
+    def secure_gap(v, v_leader):
+        return krauss.secure_gap(d, v, v_leader, dt) if model == "krauss" else idm.secure_gap(d, v, v_leader)
     lead_gap = _take(veh.x, leader, 0.0) - d.length - veh.x - veh.min_gap
-    lead_need = idm.secure_gap(d, veh.v, _take(veh.v, leader, 0.0)) / d.lc_assertive
+    lead_need = secure_gap(veh.v, _take(veh.v, leader, 0.0)) / d.lc_assertive
     foll_x = _take(veh.x, follower, 0.0)
     foll_v = _take(veh.v, follower, 0.0)
     foll_gap = veh.x - d.length - foll_x - _take(veh.min_gap, follower, 0.0)
-    foll_need = idm.secure_gap(d, foll_v, veh.v) / d.lc_assertive
+    foll_need = secure_gap(foll_v, veh.v) / d.lc_assertive
     lead_ok = ~leader.exists | ((lead_gap >= lead_need) & (lead_gap >= 0.0))
     foll_ok = ~follower.exists | ((foll_gap >= foll_need) & (foll_gap >= 0.0))
     return lead_ok & foll_ok
 
 
 def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys,
-                 control: VehicleControl) -> LaneChangeResult:
+                 control: VehicleControl, model: str = "idm") -> LaneChangeResult:
     """Decide this step's lane changes on the post-movement state (``sorted_keys`` matches ``veh``)."""
     d, road = params.driver, params.road
     dt = params.sim.step_length
@@ -123,8 +128,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     want_right = ~want_left & mainline & hv_right_ok & (speed_right | keep_right_go)
 
     # --- safety and one change per gap ---------------------------------------------------------
-    safe_left = is_safe(params, veh, l_lead, l_foll)
-    safe_right = is_safe(params, veh, r_lead, r_foll)
+    safe_left = is_safe(params, veh, l_lead, l_foll, model)
+    safe_right = is_safe(params, veh, r_lead, r_foll, model)
     hv = ~control.lane_change_mask
     go_left = hv & want_left & safe_left
     go_right = hv & want_right & safe_right

@@ -191,16 +191,17 @@ def insertion_events(state, inserted, length: float):
     return speeds, gaps
 
 
-def lane_tails(cfg: Config, state, inserted) -> tuple:
+def lane_tails(cfg: Config, state, inserted, front_offset: float = 0.0) -> tuple:
     """Per lane, what an insertion in this step saw: (bumper gap from an inserted front to the lane's last vehicle,
-    that vehicle's speed, whether there is one), the vehicles inserted in the step left out."""
+    that vehicle's speed, whether there is one), the vehicles inserted in the step left out. An inserted front
+    is one length from the lane start, plus ``front_offset`` (SUMO's departPos="base" adds POSITION_EPS)."""
     veh = state.vehicles
     act, x, v, lane = (np.asarray(a) for a in (veh.active, veh.x, veh.v, veh.lane))
     others = act & ~np.asarray(inserted)
     r, d = cfg.road, cfg.driver
     gaps, speeds, has = [], [], []
     for lane_id in range(r.num_lanes):
-        front = (r.ramp_start if lane_id == 0 else 0.0) + d.length
+        front = (r.ramp_start if lane_id == 0 else 0.0) + d.length + front_offset
         mine = np.flatnonzero(others & (lane == lane_id))
         tail = mine[np.argmin(x[mine])] if mine.size else None
         gaps.append(float(x[tail] - d.length - front) if tail is not None else 1e6)
@@ -231,7 +232,8 @@ def insertion(cfg: Config, seeds: int = 3, envs: int = 8, duration: float = 120.
     hv = replace(cfg, traffic=dict(penetration_rate=0.0))
     steps = int(round(duration / hv.sim.step_length))
     sumo_speeds, sumo_gaps = [], []
-    seen = dict(inserted=[], held=[])  # (gap, tail speed, has tail, SUMO's speed)
+    seen = dict(inserted=[], held=[])  # (gap, tail speed, has tail, SUMO's speed, lane)
+    offsets = []
     with SumoMergeEnv(hv, settings, duration) as twin:
         keep = jax.jit(POLICIES["keep"](twin.env))
         for seed in range(first_seed, first_seed + seeds):
@@ -241,32 +243,44 @@ def insertion(cfg: Config, seeds: int = 3, envs: int = 8, duration: float = 120.
             for _ in range(steps):
                 obs, state, _, _, info = twin.step(key, keep(key, obs, state, twin.params))
                 snap, events = jax.device_get((info["sim_state"], info["events"]))
+                x_new = np.asarray(snap.vehicles.x)[np.asarray(events.inserted)]
+                lane_new = np.asarray(snap.vehicles.lane)[np.asarray(events.inserted)]
+                starts = np.where(lane_new == 0, hv.road.ramp_start, 0.0) + hv.driver.length
+                offsets += (x_new - starts).tolist()  # where SUMO puts an inserted front
                 s, g = insertion_events(snap, events.inserted, hv.driver.length)
                 sumo_speeds += s
                 sumo_gaps += g
                 waiting = backlog + np.asarray(events.arrivals)
-                gaps, tail_v, has = lane_tails(hv, snap, events.inserted)
+                offset = float(np.median(offsets)) if offsets else 0.0
+                gaps, tail_v, has = lane_tails(hv, snap, events.inserted, offset)
                 lanes, v, act = (np.asarray(a) for a in (snap.vehicles.lane, snap.vehicles.v, snap.vehicles.active))
                 for lane_id in range(hv.road.num_lanes):
                     new = np.flatnonzero(np.asarray(events.inserted) & act & (lanes == lane_id))
                     if new.size:
-                        seen["inserted"].append((gaps[lane_id], tail_v[lane_id], has[lane_id], float(v[new[0]])))
+                        seen["inserted"].append((gaps[lane_id], tail_v[lane_id], has[lane_id], float(v[new[0]]),
+                                                 lane_id))
                     elif waiting[lane_id] > 0:
-                        seen["held"].append((gaps[lane_id], tail_v[lane_id], has[lane_id], np.nan))
+                        seen["held"].append((gaps[lane_id], tail_v[lane_id], has[lane_id], np.nan, lane_id))
                 backlog = np.asarray(snap.backlog)
     sim, params = Simulator.from_config(hv)
     v0 = desired_speed(params.driver, params.road.speed_limit)
 
     def rule(rows):
-        a = np.asarray(rows, np.float64).reshape(-1, 4)
+        a = np.asarray(rows, np.float64).reshape(-1, 5)
         fits, speed = depart(params, jnp.asarray(a[:, 0], jnp.float32), jnp.asarray(a[:, 1], jnp.float32),
                              jnp.asarray(a[:, 2] > 0), v0, sim.driver_model, sim.depart_speed)
         return np.asarray(fits), np.asarray(speed, np.float64), a[:, 3]
 
     fits_in, speed_in, sumo_in = rule(seen["inserted"])
     fits_held, _, _ = rule(seen["held"])
-    events = dict(sumo_insertions=len(sumo_in), allowed_share=float(fits_in.mean()),
-                  max_speed_diff_mps=float(np.abs(speed_in - sumo_in).max()),
+    diff = np.abs(speed_in - sumo_in)
+    worst = np.argsort(-diff)[:5]
+    rows_in = np.asarray(seen["inserted"], np.float64).reshape(-1, 5)
+    events = dict(sumo_insertions=len(sumo_in), sumo_front_offset_m=float(np.median(offsets)),
+                  allowed_share=float(fits_in.mean()),
+                  max_speed_diff_mps=float(diff.max()), within_001_share=float(np.mean(diff < 0.01)),
+                  worst=[dict(lane=int(rows_in[i, 4]), gap=float(rows_in[i, 0]), tail_speed=float(rows_in[i, 1]),
+                              sumo_speed=float(sumo_in[i]), rule_speed=float(speed_in[i])) for i in worst],
                   sumo_holds=len(fits_held), held_share=float((~fits_held).mean()) if len(fits_held) else 1.0)
 
     step = jax.jit(jax.vmap(sim.step, in_axes=(0, 0, None)))

@@ -94,8 +94,9 @@ def test_krauss_step_traces_once_and_vmap_equals_single_calls():
         states, _ = vstep(step_keys, states, params)
         singles = [jstep(k, s)[0] for k, s in zip(step_keys, singles)]
     assert len(traces) == 1
-    for i, s in enumerate(singles):
-        np.testing.assert_array_equal(np.asarray(states.vehicles.v[i]), np.asarray(s.vehicles.v))
+    for i, s in enumerate(singles):  # the same vehicles, speeds to float32 rounding (XLA fuses the batch otherwise)
+        np.testing.assert_array_equal(np.asarray(states.vehicles.active[i]), np.asarray(s.vehicles.active))
+        np.testing.assert_allclose(np.asarray(states.vehicles.v[i]), np.asarray(s.vehicles.v), rtol=0, atol=1e-4)
     assert int(states.counters.inserted.sum()) > 10
 
 
@@ -118,3 +119,33 @@ def test_bad_regime_settings_name_the_key():
         load_config(DEFAULT_CONFIG, ["traffic.depart_speed=avg"])
     with pytest.raises(ConfigError, match=r"driver\.sigma"):
         load_config(DEFAULT_CONFIG, ["driver.sigma=1.5"])
+
+
+def test_ramp_demand_counts_every_arrival_and_shows_a_starved_ramp():
+    """Beside the success rate: served per hour and the share of ramp arrivals still waiting. Stopping every ramp
+    vehicle where it enters resolves none of them (success rate undefined), and the waiting share says so."""
+    from zmerge_jax.metrics import step_metrics, summarize
+    from zmerge_jax.types import VehicleControl
+    sim, params = small_sim("traffic.mainline_flow=1200", "traffic.ramp_flow=900")
+    step = jax.jit(sim.step)
+    metrics = jax.jit(lambda p, s, n, e: step_metrics(p, s, n, e, sim.num_lanes))
+
+    def run(starve: bool, steps=600):
+        state, rows = sim.reset(jax.random.PRNGKey(0), params), []
+        for t in range(steps):
+            veh = state.vehicles
+            hold = veh.active & (veh.lane == 0) & starve  # speed 0 (setSpeed) from the step after insertion
+            control = VehicleControl.none(sim.num_slots).replace(speed_mask=hold)
+            new, events = step(jax.random.PRNGKey(t), state, params, control)
+            rows.append(jax.device_get(metrics(params, state, new, events)))
+            state = new
+        series = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+        return summarize(series, 1, steps, 0.1), state
+
+    s, state = run(starve=False)
+    assert s["ramp_arrivals"] == s["ramp_inserted"] + int(state.backlog[0]) > 5
+    assert s["ramp_served_veh_per_h"] == pytest.approx(float(state.counters.ramp_merged) / (60.0 / 3600.0))
+    assert s["ramp_waiting_share_pct"] < 50.0
+    starved, state = run(starve=True)
+    assert starved["ramp_resolved"] == 0 and np.isnan(starved["ramp_success_rate_pct"])
+    assert starved["ramp_served_veh_per_h"] == 0.0 and starved["ramp_waiting_share_pct"] == 100.0

@@ -8,6 +8,7 @@ saves every array to an ``.npz`` (``--save``, e.g. on main) or compares bit for 
 
     python benchmarks/bit_identity.py --save /tmp/main.npz        # on the reference commit
     python benchmarks/bit_identity.py --check /tmp/main.npz       # on the branch (any --host-devices)
+    python benchmarks/bit_identity.py --compare /tmp/main.npz /tmp/branch.npz   # two saved runs
 """
 from __future__ import annotations
 
@@ -69,22 +70,31 @@ def main(argv=None):
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--save", type=Path)
     group.add_argument("--check", type=Path)
+    group.add_argument("--compare", type=Path, nargs=2, metavar=("REF", "OTHER"),
+                       help="compare two files written by --save (runs nothing)")
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--host-devices", type=int, default=1)
     args = parser.parse_args(argv)
+    if args.compare:
+        return compare(dict(np.load(args.compare[0])), dict(np.load(args.compare[1])), "saved runs")
     out = outputs(args.envs, args.steps)
     if args.save:
         np.savez_compressed(args.save, **out)
         print(f"saved {len(out)} arrays to {args.save} ({len(jax.devices())} devices)")
         return 0
-    ref = dict(np.load(args.check))
+    return compare(dict(np.load(args.check)), out, f"{len(jax.devices())} devices")
+
+
+def compare(ref: dict, out: dict, what: str) -> int:
+    """Print the arrays that differ (shape or bytes) and the count of identical ones; 1 if any differ."""
     bad = sorted(k for k in set(ref) | set(out)
                  if k not in ref or k not in out or ref[k].shape != out[k].shape
                  or ref[k].tobytes() != out[k].tobytes())
     for k in bad[:200]:
         print("DIFFERS:", k)
-    print(f"{len(out) - len(bad)} of {len(set(ref) | set(out))} arrays bit-identical ({len(jax.devices())} devices)")
+    total = len(set(ref) | set(out))
+    print(f"{total - len(bad)} of {total} arrays bit-identical ({what})")
     return 1 if bad else 0
 
 

@@ -1,4 +1,4 @@
-"""The sharded ``ChunkedRollout`` (``shard_map`` over two CPU devices) equals the unsharded one.
+"""The sharded ``ChunkedRollout`` and ``rollout`` (``shard_map`` over two CPU devices) equal the unsharded ones.
 
 Each run is a subprocess, because the number of CPU devices is fixed when JAX starts (as in
 ``test_training.test_sharding_over_two_cpu_devices_gives_the_same_loss``).
@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent("""
     from zmerge_jax.agents.reference import random_policy
     from zmerge_jax.config import load_config
     from zmerge_jax.env import MergeEnv
-    from zmerge_jax.rollout import ChunkedRollout
+    from zmerge_jax.rollout import ChunkedRollout, rollout
     cfg = load_config(sys.argv[1], ["traffic.max_vehicles=32", "env.episode_steps=50"])
     env, params = MergeEnv.from_config(cfg)
     out = {}
@@ -32,6 +32,10 @@ SCRIPT = textwrap.dedent("""
         for part, tree in (("state", state), ("sums", sums), ("traj0", traj0)):
             leaves = jax.tree_util.tree_leaves_with_path(tree)
             out.update({f"{name}/{part}" + jax.tree_util.keystr(p): np.asarray(a) for p, a in leaves})
+    final, metrics = rollout(env.sim, jax.random.PRNGKey(3), params, 4, 40)
+    for part, tree in (("state", final), ("metrics", metrics)):
+        out.update({f"rollout/{part}" + jax.tree_util.keystr(p): np.asarray(a)
+                    for p, a in jax.tree_util.tree_leaves_with_path(tree)})
     np.savez(sys.argv[2], devices=len(jax.devices()), sharded=sharded, **out)
 """)
 

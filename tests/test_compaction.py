@@ -140,7 +140,9 @@ def test_chunked_rollout_block_by_block_equals_all_at_once(small):
 
 def test_rollout_is_the_chunked_path_kept_per_environment(small):
     """``rollout`` runs what ``ChunkedRollout`` runs (``run_envs``) with the same keys, keeping each environment's
-    metrics; in blocks and with per-environment parameters it gives the same."""
+    metrics; in blocks and with per-environment parameters it gives the same. Discrete fields are equal; floats
+    to an ulp (``ChunkedRollout`` compiles the parameters in as constants, ``rollout`` takes them as arguments:
+    measured one speed of 256 off by 2.4e-7)."""
     sim, params, _ = small
     key = jax.random.PRNGKey(5)
     k_reset, k_run = jax.random.split(key)
@@ -148,7 +150,7 @@ def test_rollout_is_the_chunked_path_kept_per_environment(small):
     final_c, sums, _ = chunked.run_chunk(chunked.reset(k_reset), k_run)
     final, metrics = rollout(sim, key, params, 8, 60)
     assert np.asarray(metrics["active"]).shape == (8, 60) and np.asarray(metrics["active"]).sum() > 100
-    _assert_same(final, final_c, rtol=0, atol=0)
+    _assert_same(final, final_c, rtol=1e-6, atol=1e-5)
     _assert_same({k: np.asarray(v).sum(axis=0) for k, v in metrics.items()}, sums, rtol=1e-6, atol=1e-3)
     batched = jax.tree.map(lambda x: np.broadcast_to(x, (8,) + np.shape(x)), params)
     blocked = rollout(dataclasses.replace(sim, block_envs=4), key, batched, 8, 60, params_batched=True)

@@ -60,6 +60,9 @@ def test_sharded_rollout_equals_unsharded(tmp_path):
             # Sums over environments add in another order across two devices, and XLA compiles the per-device
             # program for a smaller batch, which moves a few float results by an ulp (measured: at most 6e-8
             # here); everything discrete (lanes, slots, counts, masks) is equal.
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=k)
+            # rollout keeps each environment's per-step jerk: an ulp of a speed there is |dv| / dt^2 (measured:
+            # 1.9e-4 on a jerk sum of 5.2, on two devices)
+            tol = dict(rtol=1e-4, atol=1e-3) if k.startswith("rollout/metrics") else dict(rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(a, b, err_msg=k, **tol)
         else:
             np.testing.assert_array_equal(a, b, err_msg=k)

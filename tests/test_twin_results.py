@@ -31,7 +31,9 @@ SUMMARY_RTOL = 1e-12  # relative: float64 rounding of a ratio, nothing more
 TIMING = ("decision_ms", "step_ms", "wall_s")  # prefixes of what is measured, not computed
 
 
-def run_case(name: str, cache_dir: str) -> dict:
+def run_case(name: str, cache_dir: str, keys=None) -> dict:
+    """The case's summary and series digest; ``keys``: the series to digest (default: all of them), so that
+    a series added since the reference was recorded leaves the comparison of the others intact."""
     from sumo_validate.evaluate import EvalSpec, run_seed
     from sumo_validate.settings import SumoSettings
 
@@ -40,7 +42,7 @@ def run_case(name: str, cache_dir: str) -> dict:
                     duration=DURATION_S, settings=SumoSettings(cache_dir=cache_dir))
     result = run_seed(spec, seed)
     summary = {k: v for k, v in result["summary"].items() if not k.startswith(TIMING)}
-    series = {k: v for k, v in result["series"].items() if not k.startswith(TIMING)}
+    series = {k: v for k, v in result["series"].items() if not k.startswith(TIMING) and (keys is None or k in keys)}
     digest = hashlib.sha256()
     for k in sorted(series):
         digest.update(k.encode() + np.asarray(series[k], np.float64).tobytes())
@@ -52,8 +54,8 @@ def run_case(name: str, cache_dir: str) -> dict:
 def test_per_seed_results_are_those_of_the_getter_code_path(name, tmp_path_factory):
     pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
     expected = json.loads(REFERENCE.read_text())["cases"][name]
-    got = run_case(name, str(tmp_path_factory.getbasetemp() / "sumo_cache"))
-    assert got["series_keys"] == expected["series_keys"]
+    got = run_case(name, str(tmp_path_factory.getbasetemp() / "sumo_cache"), keys=set(expected["series_keys"]))
+    assert got["series_keys"] == expected["series_keys"]  # every recorded series is still there
     for key, value in expected["summary"].items():  # readable first: which figure moved
         both_nan = isinstance(value, float) and np.isnan(value) and np.isnan(got["summary"][key])
         # summary figures are ratios of the series' sums, which are exact below; the shared

@@ -248,27 +248,39 @@ def _worker(spec: EvalSpec, seed: int, out: str, progress) -> None:
         raise
 
 
+def _drain(channel, on_progress) -> None:
+    """Pass on every progress message waiting in one worker's queue."""
+    try:
+        while True:
+            on_progress(*channel.get_nowait())
+    except queue.Empty:
+        pass
+
+
 def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> None:
+    """Each worker reports progress on a queue of its own: a worker killed while it writes (holding the queue's
+    lock) can then only break its own channel, never block the others (a shared queue did: the surviving
+    worker hung at exit, waiting for the lock its killed neighbour held)."""
     ctx = multiprocessing.get_context("spawn")  # no fork after JAX has started; one libsumo per process
-    progress = ctx.Queue()
-    waiting, running = list(seeds), {}
+    waiting, running, channels = list(seeds), {}, {}
     while waiting or running:
         while waiting and len(running) < workers:
             seed = waiting.pop(0)
-            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), progress), daemon=True,
+            channels[seed] = ctx.Queue()
+            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed]), daemon=True,
                                name=f"{WORKER_NAME}{seed}")
             proc.start()
             running[seed] = proc
-        try:
-            while True:
-                on_progress(*progress.get(timeout=POLL_S))
-        except queue.Empty:
-            pass
+        time.sleep(POLL_S)
         for seed, proc in list(running.items()):
+            _drain(channels[seed], on_progress)
             if proc.exitcode is None:
                 continue
+            if proc.exitcode == 0:
+                _drain(channels[seed], on_progress)  # what it wrote just before it ended
             proc.join()
             del running[seed]
+            channels.pop(seed).close()
             result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
             if proc.exitcode == 0 and result_file.is_file():
                 on_done(seed, json.loads(result_file.read_text()), None)

@@ -30,9 +30,13 @@ def test_invariants_hold_on_random_traffic(small, invariant_run, seed, mainline_
     veh = final.vehicles
     d, road = params.driver, params.road
 
-    # No NaN anywhere in the state.
-    for leaf in jax.tree.leaves(final):
-        assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+    # No NaN or infinity anywhere in the state, except +inf in lc_advice, which means "no advice" (types.py).
+    for path, leaf in jax.tree_util.tree_leaves_with_path(final):
+        leaf = np.asarray(leaf, dtype=float)
+        if jax.tree_util.keystr(path).endswith(".lc_advice"):
+            assert not np.isnan(leaf).any() and (leaf >= 0.0).all(), "lc_advice: a speed >= 0 or +inf (none)"
+        else:
+            assert np.all(np.isfinite(leaf)), jax.tree_util.keystr(path)
     # Speeds within [0, limit].
     assert (v[active] >= 0.0).all() and (v[active] <= float(road.speed_limit) + 1e-4).all()
     # Vehicles are conserved: inserted = exited + removed + on the road.

@@ -15,14 +15,12 @@ the old one for bootstrapping. Everything jits and vmaps over environments and o
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from zmerge_jax import compaction
 from zmerge_jax.actions import AgentLimits, HybridAction, check_kinds, decode, profile
 from zmerge_jax.config import Config
 from zmerge_jax.methods import MethodSpec, method_spec
@@ -168,76 +166,6 @@ class MergeEnv:
             sim_state=new_sim,  # the simulator right after the step, before any auto-reset
         )
         return obs_out, next_state, reward, done, info
-
-    def step_envs(self, keys: jax.Array, states: EnvState, actions: HybridAction, params: SimParams,
-                  params_batched: bool = False, reduce=None):
-        """``step`` of a batch of environments (leading axis E on every leaf; on ``params`` too if
-        ``params_batched``): the same results as ``jax.vmap(step)``, computed on compacted slot views where
-        the environments have room (``compaction``, ``Simulator.step_envs``). A lossy V2X channel draws its
-        losses per slot, so with ``v2x.packet_loss`` > 0 every environment steps all slots.
-
-        ``reduce(params, state, (obs, next_state, reward, done, info))``, if given, maps one environment's
-        step to per-environment values without a slot axis (sums over slots, e.g. ``rollout.env_step_metrics``);
-        it is evaluated on the slots each environment was stepped on, and its values are returned as a
-        sixth output. Outputs that only ``reduce`` reads are then never assembled on all slots.
-        """
-        sim = self.sim
-
-        def full_one(p, k, s, a):
-            out = self.step(k, s, a, p)
-            return out if reduce is None else (out, reduce(p, s, out))
-
-        def unview_one(p, args, out):
-            s = args[1]
-            return self._step_unview(p, s, out) if reduce is None else (self._step_unview(p, s, out[0]), out[1])
-
-        def tier(k_slots):
-            view_env = dataclasses.replace(self, sim=sim.view_of(k_slots))
-
-            def view_one(p, k, s, a):
-                s_view = self._state_view(s, k_slots)
-                out = view_env.step(k, s_view, compaction.view(a, k_slots), p)
-                return out if reduce is None else (out, reduce(p, s_view, out))
-            return k_slots, view_one, unview_one
-
-        tiers = [] if self.lossy_v2x else [tier(k) for k in sim.tiers_for(keys.shape[0])]
-        out = compaction.step_batch(full_one, tiers, sim.num_lanes, sim.large_share, states.sim.vehicles.active,
-                                    params, params_batched, keys, states, actions)
-        return out if reduce is None else (*out[0], out[1])
-
-    def _state_view(self, state: EnvState, k: int) -> EnvState:
-        """``state`` on its first ``k`` slots (``compaction``): every vehicle and neighbour is there."""
-        return state.replace(sim=compaction.state_view(state.sim, k),
-                             channel=state.channel.replace(received=state.channel.received[:k]),
-                             agents=state.agents[:k], neighbours=compaction.view(state.neighbours, k))
-
-    def _step_unview(self, params: SimParams, before: EnvState, out):
-        """The outputs of ``step`` on all slots from those on a view: past the view, what ``step`` leaves in
-        slots that are empty before and after it (or, after an auto-reset, the fresh episode's)."""
-        obs, state, reward, done, info = out
-        n = self.sim.num_slots
-        _, fresh = self.reset(None, params)
-        stepped = compaction.empty_after_step(before.sim.vehicles)
-        ch = state.channel  # the step's delivery reaches the slots past the view too (no losses on views)
-        received = jnp.where(ch.fresh[-1], ch.history[-1][None, :], before.channel.received)
-        truncated = info["truncated"]
-
-        def pick(after_reset, after_step):
-            return jax.tree.map(lambda r, s: jax.lax.select(truncated, r, s), after_reset, after_step)
-
-        put = compaction.put_back
-        new_state = put(fresh.replace(channel=fresh.channel.replace(received=pick(fresh.channel.received, received))),
-                        state.replace(sim=compaction.state_unview(pick(fresh.sim.vehicles, stepped), state.sim)))
-        zeros_obs = jnp.zeros((n, OBS_DIM), jnp.float32)
-        base_info = dict(final_obs=zeros_obs, truncated=truncated, invalid_actions=info["invalid_actions"],
-                         reward_terms={k: jnp.zeros((n,), v.dtype) for k, v in info["reward_terms"].items()},
-                         checked_kind=jnp.full((n,), -1, jnp.int32), agents=jnp.zeros((n,), bool),
-                         vehicle_id=before.sim.vehicles.vehicle_id)
-        info_out = put(base_info, {k: info[k] for k in base_info})
-        info_out.update(events=compaction.events_unview(info["events"], n),
-                        sim_state=compaction.state_unview(stepped, info["sim_state"]))
-        return (put(zeros_obs, obs), new_state, put(jnp.zeros((n,), reward.dtype), reward),
-                put(jnp.zeros((n,), bool), done), info_out)
 
     def _reward(self, params: SimParams, sim_state: SimState, events, lead, foll):
         """Rewards on the state after the step; ``lead``/``foll`` are its own-lane neighbours."""

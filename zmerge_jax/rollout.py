@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from zmerge_jax import batching
 from zmerge_jax.metrics import step_metrics
 from zmerge_jax.simulator import Simulator
 from zmerge_jax.types import SimParams, SimState
@@ -48,11 +49,11 @@ def scan_steps(sim: Simulator, params: SimParams, state: SimState, key: jax.Arra
 def scan_steps_envs(sim: Simulator, params: SimParams, states: SimState, env_keys: jax.Array, num_steps: int,
                     record: bool = False, extra=None, params_batched: bool = False):
     """``scan_steps`` of a batch of environments (leading axis E on ``states``, ``env_keys`` and, if
-    ``params_batched``, ``params``), stepped together by ``Simulator.step_envs``.
+    ``params_batched``, ``params``), stepped together by ``batching.step_sims``.
 
     The same results as ``jax.vmap`` of ``scan_steps`` (each environment draws from its own key the same
     way), with the outputs' leading axes (E, T). The metrics (and ``extra``, which must reduce over the
-    slots) are evaluated on the slots each environment was stepped on (``Simulator.step_envs(reduce=...)``).
+    slots) are evaluated on the slots each environment was stepped on (``batching.step_sims(reduce=...)``).
     """
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
 
@@ -63,7 +64,7 @@ def scan_steps_envs(sim: Simulator, params: SimParams, states: SimState, env_key
         return m
 
     def body(s, k):
-        new, events, m = sim.step_envs(k, s, params, params_batched=params_batched, reduce=per_env)
+        new, events, m = batching.step_sims(sim, k, s, params, params_batched=params_batched, reduce=per_env)
         v = new.vehicles
         traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
         return new, (m, traj)
@@ -135,12 +136,30 @@ def env_step_metrics(env, params: SimParams, state, reward, done, info) -> dict:
 
 
 def env_step_reduce(env):
-    """``env_step_metrics`` as ``MergeEnv.step_envs``'s ``reduce``: summed on the slots each environment was
+    """``env_step_metrics`` as ``batching.step_envs``'s ``reduce``: summed on the slots each environment was
     stepped on."""
     def reduce(p, s, out):
         _, _, reward, done, info = out
         return env_step_metrics(env, p, s, reward, done, info)
     return reduce
+
+
+def env_scan_body(env, policy, params: SimParams, record=None):
+    """The ``lax.scan`` body of one multi-agent environment driven by ``policy``: carry ``(obs, EnvState)``,
+    one step key in, ``(env_step_metrics, record(state, action, info, next_state) or None)`` out."""
+    def body(c, k):
+        obs, state = c
+        k_policy, k_step = jax.random.split(k)
+        action = policy(k_policy, obs, state, params)
+        obs2, state2, reward, done, info = env.step(k_step, state, action, params)
+        m = env_step_metrics(env, params, state, reward, done, info)
+        return (obs2, state2), (m, None if record is None else record(state, action, info, state2))
+    return body
+
+
+def _trajectory(state, action, info, next_state) -> Trajectory:
+    v = next_state.sim.vehicles
+    return Trajectory(v.x, v.v, v.lane, v.active)
 
 
 def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_steps: int, record: bool = False):
@@ -149,23 +168,14 @@ def scan_env_steps(env, policy, params: SimParams, carry, key: jax.Array, num_st
     ``carry`` is ``(obs, EnvState)``. Returns (carry, (metrics, Trajectory|None)); the metrics are the
     simulator's ``step_metrics`` plus the agents' reward sums, agent-steps and invalid-action counts.
     """
-    def body(c, k):
-        obs, state = c
-        k_policy, k_step = jax.random.split(k)
-        action = policy(k_policy, obs, state, params)
-        obs2, state2, reward, done, info = env.step(k_step, state, action, params)
-        m = env_step_metrics(env, params, state, reward, done, info)
-        v = state2.sim.vehicles
-        traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
-        return (obs2, state2), (m, traj)
-
+    body = env_scan_body(env, policy, params, _trajectory if record else None)
     return jax.lax.scan(body, carry, jax.random.split(key, num_steps))
 
 
 def scan_env_steps_envs(env, policy, params: SimParams, carry, env_keys: jax.Array, num_steps: int,
                         record: bool = False):
     """``scan_env_steps`` of a batch of environments (leading axis E on ``carry`` and ``env_keys``), stepped
-    together by ``MergeEnv.step_envs``: the same results as ``jax.vmap`` of ``scan_env_steps``, with the
+    together by ``batching.step_envs``: the same results as ``jax.vmap`` of ``scan_env_steps``, with the
     outputs' leading axes (E, T)."""
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(env_keys), 0, 1)  # (T, E, 2)
     reduce = env_step_reduce(env)
@@ -174,7 +184,7 @@ def scan_env_steps_envs(env, policy, params: SimParams, carry, env_keys: jax.Arr
         obs, state = c
         k_policy, k_step = jnp.swapaxes(jax.vmap(jax.random.split)(keys), 0, 1)
         action = jax.vmap(policy, in_axes=(0, 0, 0, None))(k_policy, obs, state, params)
-        obs2, state2, _, _, _, m = env.step_envs(k_step, state, action, params, reduce=reduce)
+        obs2, state2, _, _, _, m = batching.step_envs(env, k_step, state, action, params, reduce=reduce)
         v = state2.sim.vehicles
         traj = Trajectory(v.x, v.v, v.lane, v.active) if record else None
         return (obs2, state2), (m, traj)

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from zmerge_jax import compaction
 from zmerge_jax.accounting import ramp_events, stops
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics import idm, krauss, strategic
@@ -33,7 +32,8 @@ class Simulator:
     num_slots: int = 128
     num_lanes: int = 3
     key_slots: int = 0      # slots the packed keys are laid out for (0: num_slots); a view keeps its road's
-    view_slots: int = 0     # ``step_envs``: slots of a compacted view (0: off; ``compaction``)
+    # Batching of several roads on compacted slot views: read only by ``zmerge_jax.batching`` (``compaction``)
+    view_slots: int = 0     # slots of a compacted view (0: off)
     small_view_slots: int = 0  # a smaller view, tried first (0: off)
     view_min_envs: int = 64
     large_share: float = 0.125
@@ -55,23 +55,6 @@ class Simulator:
     @property
     def layout(self) -> KeyLayout:
         return KeyLayout.make(self.key_slots or self.num_slots, self.num_lanes)
-
-    @property
-    def view_tiers(self) -> tuple[int, ...]:
-        """The view sizes that ``step_envs`` tries, smallest first (empty: views off)."""
-        if not 0 < self.view_slots < self.num_slots:
-            return ()
-        return tuple(k for k in (self.small_view_slots, self.view_slots) if k)
-
-    def tiers_for(self, num_envs: int) -> tuple[int, ...]:
-        """The view sizes ``step_envs`` tries on a batch of ``num_envs`` (none below ``view_min_envs``: the views
-        would compile the step again for little gain)."""
-        return self.view_tiers if num_envs >= self.view_min_envs else ()
-
-    def view_of(self, view_slots: int) -> "Simulator":
-        """The simulator of a compacted view of ``view_slots`` slots, with this road's key layout."""
-        return Simulator(num_slots=view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots,
-                         driver_model=self.driver_model, depart_speed=self.depart_speed)
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: SimParams) -> SimState:
@@ -255,34 +238,3 @@ class Simulator:
         new_state = SimState(vehicles=veh, sorted_keys=keys, backlog=backlog, step=state.step + 1,
                              next_id=next_id, counters=counters)
         return new_state, events
-
-    def step_envs(self, keys: jax.Array, states: SimState, params: SimParams, control: VehicleControl | None = None,
-                  params_batched: bool = False, reduce=None):
-        """``step`` of a batch of environments (every leaf with a leading axis E; ``params`` too if
-        ``params_batched``): the same results as ``jax.vmap(step)``, computed on compacted slot views where
-        the environments have room (``compaction``; with ``view_slots`` set and E >= ``view_min_envs``).
-
-        ``reduce(params, state, new_state, events)``, if given, maps one environment's step to values without
-        a slot axis (sums over slots, e.g. ``metrics.step_metrics``), evaluated on the slots it was stepped on
-        and returned as a third output (``MergeEnv.step_envs``)."""
-        def full_one(p, k, s, c):
-            new, events = self.step(k, s, p, c)
-            return (new, events) if reduce is None else (new, events, reduce(p, s, new, events))
-
-        def unview_one(p, args, out):
-            s = args[1]
-            return (compaction.state_unview(compaction.empty_after_step(s.vehicles), out[0]),
-                    compaction.events_unview(out[1], self.num_slots), *out[2:])
-
-        def tier(k_slots):
-            view = self.view_of(k_slots)
-
-            def view_one(p, k, s, c):
-                s_view = compaction.state_view(s, k_slots)
-                new, events = view.step(k, s_view, p, compaction.view(c, k_slots))
-                return (new, events) if reduce is None else (new, events, reduce(p, s_view, new, events))
-            return k_slots, view_one, unview_one
-
-        tiers = [tier(k) for k in self.tiers_for(states.step.shape[0])]
-        return compaction.step_batch(full_one, tiers, self.num_lanes, self.large_share, states.vehicles.active, params,
-                                     params_batched, keys, states, control)

@@ -126,18 +126,11 @@ def record_fast(cfg, policy, seed: int, num_steps: int, progress: bool = True) -
     from tqdm import tqdm
 
     from zmerge_jax.env import MergeEnv
-    from zmerge_jax.rollout import env_step_metrics
+    from zmerge_jax.rollout import env_scan_body
 
     env, params = MergeEnv.from_config(cfg)
-
-    def body(carry, key):
-        obs, state = carry
-        key_policy, key_step = jax.random.split(key)
-        action = policy(key_policy, obs, state, params)
-        obs2, state2, reward, done, info = env.step(key_step, state, action, params)
-        metrics = env_step_metrics(env, params, state, reward, done, info)
-        return (obs2, state2), (snapshot(state, action, info["checked_kind"]), metrics)
-
+    body = env_scan_body(env, policy, params,
+                         lambda state, action, info, _: snapshot(state, action, info["checked_kind"]))
     chunk = jax.jit(lambda carry, keys: jax.lax.scan(body, carry, keys))
     key_reset, key_run = jax.random.split(jax.random.PRNGKey(seed))
     carry = env.reset(key_reset, params)
@@ -152,7 +145,7 @@ def record_fast(cfg, policy, seed: int, num_steps: int, progress: bool = True) -
             carry, out = chunk(carry, keys[i * CHUNK_STEPS:(i + 1) * CHUNK_STEPS])
             parts.append(jax.device_get(out))
             bar.update(min(CHUNK_STEPS, num_steps - bar.n))
-    snaps, series = jax.tree.map(lambda *a: np.concatenate(a)[:num_steps], *parts)
+    series, snaps = jax.tree.map(lambda *a: np.concatenate(a)[:num_steps], *parts)
     return _recording("fast simulator (zmerge_jax)", snaps, series, cfg.sim.step_length)
 
 

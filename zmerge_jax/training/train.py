@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from zmerge_jax import batching
 from zmerge_jax.config import Config
 from zmerge_jax.env import EnvState, MergeEnv
 from zmerge_jax.rollout import env_sharding, env_step_reduce, per_device, policy_rollout
@@ -129,7 +130,7 @@ class Trainer:
 
         def step_envs(keys, env_state, action, params):
             """Every environment's step and metrics (per device's share of them, under sharding)."""
-            return self.env.step_envs(keys, env_state, action, params, params_batched=params_batched,
+            return batching.step_envs(self.env, keys, env_state, action, params, params_batched=params_batched,
                                       reduce=env_step_reduce(self.env))
 
         obs2, env_state2, reward, done, info, metrics = per_device(

@@ -12,6 +12,7 @@ same step, so a reused slot never links two vehicles (``info["vehicle_id"]`` als
 After ``env.episode_steps`` steps the episode is truncated: ``info["truncated"]`` is True, the returned
 ``obs``/``state`` are those of a fresh episode and ``info["final_obs"]`` keeps the last observation of
 the old one for bootstrapping. Everything jits and vmaps over environments and over ``params``.
+A batch of environments on compacted slot views: ``zmerge_jax.batching.step_envs`` (same results as vmap).
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ DEMO_RUN   ?= results/demo-run
 # what make demo scores in SUMO (default: the run just trained), e.g. DEMO_SUMO="--policy rule"
 DEMO_SUMO  ?= --checkpoint $(DEMO_RUN)
 
-.PHONY: install test demo bench lint clean notebooks
+.PHONY: install test demo bench lint clean notebooks ship
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ demo: install
 		$(if $(wildcard $(DEMO_RUN)/checkpoint.msgpack),--resume)
 	$(VENV)/bin/zmerge eval --checkpoint $(DEMO_RUN)
 	$(VENV)/bin/zmerge sumo-eval $(DEMO_SUMO) --seeds 2 --duration 120 --out results/demo/sumo
+
+# A trained run into policies/NAME (only what loading needs) with its card: make ship RUN=runs/NAME NAME=zmerge SUMO=DIR
+ship: install
+	$(VENV)/bin/zmerge ship $(RUN) $(if $(NAME),--name $(NAME)) $(foreach d,$(SUMO),--sumo $(d))
 
 # The sim-to-sim notebooks at full settings (figures and tables into docs/sim2sim/): measured 16 + 27 min on a
 # shared 2-core machine, with the 16 policies of notebook 02 already trained (runs/fast-*)

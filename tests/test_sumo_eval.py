@@ -111,6 +111,10 @@ def test_sumo_eval_of_a_smoke_checkpoint_end_to_end(smoke_checkpoint, tmp_path, 
     summary = json.loads((out / "seed_1.json").read_text())
     assert summary["method"] == "zmerge" and summary["agent_steps"] > 0 and summary["steps"] == 40
     assert summary["decision_ms_p50"] > 0 and (out / "seed_1_series.csv").is_file()
+    # the twin's rows carry the AV comfort past the warm-up zone (metrics.comfort_counts), as the fast simulator's
+    header = (out / "seed_1_series.csv").read_text().splitlines()[0].split(",")
+    assert {"av_past_warmup_active", "av_past_warmup_above_acceptable", "av_past_warmup_jerk_sum"} <= set(header)
+    assert "av_past_warmup_share_above_acceptable_pct" in summary and "av_past_warmup_mean_abs_jerk_mps3" in summary
 
 
 def test_checkpoint_errors_are_clear(smoke_checkpoint, tmp_path, cache, capsys):

@@ -7,6 +7,7 @@
     zmerge calibrate [--config configs/default.yaml] [--out results/calibration] [--write-config PATH]
     zmerge render [--checkpoint runs/NAME | --policy rule] [--sumo] [--from S --to S] [--out merge.gif|.mp4|.html]
     zmerge reproduce --out results/reproduce [--quick] [--backend local|ray]   (every method x PR in SUMO)
+    zmerge ship runs/NAME --name NAME [--sumo DIR]   (a trained policy into policies/NAME with its card)
 """
 from __future__ import annotations
 
@@ -79,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_render(sub)
     from zmerge_jax.apps.reproduce import add_parser as add_reproduce
     add_reproduce(sub)
+    from zmerge_jax.apps.ship import add_parser as add_ship
+    add_ship(sub)
     return parser
 
 
@@ -152,6 +155,9 @@ COMPARISON_ROWS = (
     ("|a| > {comfort} m/s^2, %", "share_above_comfort_pct", "{:.1f}"),
     ("|a| > {acceptable} m/s^2, %", "share_above_acceptable_pct", "{:.1f}"),
     ("|jerk|, m/s^3", "mean_abs_jerk_mps3", "{:.2f}"),
+    ("AVs past warm-up: |a| > {comfort} m/s^2, %", "av_past_warmup_share_above_comfort_pct", "{:.1f}"),
+    ("AVs past warm-up: |a| > {acceptable} m/s^2, %", "av_past_warmup_share_above_acceptable_pct", "{:.1f}"),
+    ("AVs past warm-up: |jerk|, m/s^3", "av_past_warmup_mean_abs_jerk_mps3", "{:.2f}"),
     ("reward per agent-step", "reward_per_agent_step", "{:.4f}"),
     ("invalid actions, %", "invalid_action_share_pct", "{:.2f}"),
 )
@@ -266,6 +272,9 @@ def format_summary(summary: dict) -> str:
          f"{summary['mean_abs_accel_mps2']:.2f} m/s^2; {summary['share_above_comfort_pct']:.1f} %; "
                                      f"{summary['share_above_acceptable_pct']:.1f} %"),
         ("|jerk| mean", f"{summary['mean_abs_jerk_mps3']:.2f} m/s^3"),
+        ("AVs past warm-up: > {comfort}; > {acceptable}; |jerk|".format(**_accel_labels(summary["accel_thresholds"])),
+         f"{summary['av_past_warmup_share_above_comfort_pct']:.1f} %; "
+         f"{summary['av_past_warmup_share_above_acceptable_pct']:.1f} %; {summary['av_past_warmup_mean_abs_jerk_mps3']:.2f} m/s^3"),
         ("lane changes per vehicle", f"{summary['lane_changes_per_veh']:.3f}"),
         ("throughput", f"{summary['vehicle_steps_per_s'] / 1e6:.2f} M vehicle-steps/s ({summary['wall_s']:.1f} s wall, incl. compile)"),
     ]

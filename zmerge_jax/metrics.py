@@ -24,7 +24,8 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
   vehicle slot (``traffic.max_vehicles``) was taken; anything above 0 means the road under-inserts
   (``slot_starved_warning``);
 - comfort: mean |a|, share of vehicle-steps with |a| above ``comfort_accel`` and ``acceptable_accel``,
-  mean |jerk| over vehicles present in both steps.
+  mean |jerk| over vehicles present in both steps; the same three (``av_past_warmup_*``) over the AVs past the
+  warm-up zone (front bumper x > ``road.warmup_end``), where no vehicle still accelerates from its insertion.
 """
 from __future__ import annotations
 
@@ -80,12 +81,16 @@ def step_metrics(params: SimParams, prev: SimState, state: SimState, events: Ste
     jerk = jnp.abs(veh.accel - prev.vehicles.accel) / params.sim.step_length
     accel_q, pre_q, ramp_q = queue_lengths(params, veh, num_lanes)
     av = act & veh.is_av
-    counts = dict(active=act, av_active=av, above_comfort=act & (abs_a > m.comfort_accel),
-                  above_acceptable=act & (abs_a > m.acceptable_accel), jerk_count=both, exits=events.exited,
+    counts = dict(av_active=av, exits=events.exited,
                   collisions=events.collided, inserted=events.inserted, merges=events.merged,
                   lane_changes=events.lane_change != 0)
     sums = dict(speed_sum=jnp.where(act, veh.v, 0.0), av_speed_sum=jnp.where(av, veh.v, 0.0),
-                abs_accel_sum=jnp.where(act, abs_a, 0.0), jerk_sum=jnp.where(both, jerk, 0.0))
+                abs_accel_sum=jnp.where(act, abs_a, 0.0))
+    # comfort of every vehicle (no prefix) and of the AVs past the warm-up zone (AV_PAST_WARMUP)
+    past_warmup = veh.is_av & (veh.x > params.road.warmup_end)
+    for prefix, who in (("", act), (AV_PAST_WARMUP, act & past_warmup)):
+        counts.update(comfort_counts(prefix, who, who & both, abs_a, m))
+        sums[prefix + "jerk_sum"] = jnp.where(who & both, jerk, 0.0)
     count_totals = jnp.sum(jnp.stack([v.astype(jnp.int32) for v in counts.values()]), axis=-1)
     sum_totals = jnp.sum(jnp.stack(list(sums.values())), axis=-1)
     out = {k: count_totals[i] for i, k in enumerate(counts)}
@@ -94,6 +99,28 @@ def step_metrics(params: SimParams, prev: SimState, state: SimState, events: Ste
     out.update(counter_increments(prev, state))
     out.update(ramp_demand_metrics(state, events))
     return out
+
+
+AV_PAST_WARMUP = "av_past_warmup_"  # prefix of the comfort series and figures of the AVs past the warm-up zone
+
+
+def comfort_counts(prefix: str, who, jerk_who, abs_a, m) -> dict:
+    """The comfort counts of the vehicles ``who`` (slot mask): vehicle-steps, those above ``comfort_accel`` and
+    ``acceptable_accel``, and the vehicle-steps with a jerk (``jerk_who``: ``who`` present in both steps)."""
+    return {prefix + "active": who, prefix + "above_comfort": who & (abs_a > m.comfort_accel),
+            prefix + "above_acceptable": who & (abs_a > m.acceptable_accel), prefix + "jerk_count": jerk_who}
+
+
+def comfort_summary(s: dict, prefix: str) -> dict:
+    """Shares above the two thresholds (% of the vehicle-steps) and mean |jerk| from ``comfort_counts`` sums."""
+    steps = s[prefix + "active"].sum()
+    return {prefix + "share_above_comfort_pct": _ratio(s[prefix + "above_comfort"].sum(), steps, 100.0),
+            prefix + "share_above_acceptable_pct": _ratio(s[prefix + "above_acceptable"].sum(), steps, 100.0),
+            prefix + "mean_abs_jerk_mps3": _ratio(s[prefix + "jerk_sum"].sum(), s[prefix + "jerk_count"].sum())}
+
+
+def _ratio(a, b, scale=1.0):
+    return float(scale * a / b) if b > 0 else float("nan")
 
 
 def ramp_demand_metrics(state: SimState, events: StepEvents) -> dict:
@@ -111,16 +138,13 @@ def ramp_demand_summary(series: dict, counts: dict, hours: float) -> dict:
     arrivals = float(np.sum(series["ramp_arrivals"]))
     waiting = float(series["ramp_unresolved"][-1] + series["ramp_backlog"][-1])
 
-    def ratio(a, b, scale=1.0):
-        return float(scale * a / b) if b > 0 else float("nan")
-
     return {
         "ramp_arrivals": arrivals,
         "ramp_waiting_end": waiting,
-        "ramp_waiting_share_pct": ratio(waiting, arrivals, 100.0),
-        "ramp_served_veh_per_h": ratio(counts["ramp_merged"], hours),
-        "ramp_success_veh_per_h": ratio(counts["ramp_success"], hours),
-        "ramp_success_of_arrivals_pct": ratio(counts["ramp_success"], arrivals, 100.0),
+        "ramp_waiting_share_pct": _ratio(waiting, arrivals, 100.0),
+        "ramp_served_veh_per_h": _ratio(counts["ramp_merged"], hours),
+        "ramp_success_veh_per_h": _ratio(counts["ramp_success"], hours),
+        "ramp_success_of_arrivals_pct": _ratio(counts["ramp_success"], arrivals, 100.0),
     }
 
 
@@ -141,35 +165,32 @@ def summarize(series: dict, num_envs: int, num_steps: int, step_length: float) -
     hours = num_envs * num_steps * step_length / 3600.0
     resolved = c["ramp_success"] + c["ramp_failed"]
 
-    def ratio(a, b, scale=1.0):
-        return float(scale * a / b) if b > 0 else float("nan")
-
     out = {
         "envs": num_envs,
         "steps": num_steps,
         "simulated_hours": hours,
         "vehicle_steps": veh_steps,
-        "mean_vehicles_on_road": ratio(veh_steps, num_envs * num_steps),
-        "average_speed_mps": ratio(s["speed_sum"].sum(), veh_steps),
-        "av_average_speed_mps": ratio(s["av_speed_sum"].sum(), s["av_active"].sum()),
+        "mean_vehicles_on_road": _ratio(veh_steps, num_envs * num_steps),
+        "average_speed_mps": _ratio(s["speed_sum"].sum(), veh_steps),
+        "av_average_speed_mps": _ratio(s["av_speed_sum"].sum(), s["av_active"].sum()),
         "collisions": c["collided"],
-        "av_collision_rate_pct": ratio(c["av_collided"], c["av_inserted"], 100.0),
-        "ramp_success_rate_pct": ratio(c["ramp_success"], resolved, 100.0),
+        "av_collision_rate_pct": _ratio(c["av_collided"], c["av_inserted"], 100.0),
+        "ramp_success_rate_pct": _ratio(c["ramp_success"], resolved, 100.0),
         "ramp_resolved": resolved,
         "ramp_inserted": c["ramp_inserted"],
-        "queue_accel_lane_mean": ratio(s["queue_accel"].sum(), num_envs * num_steps),
-        "queue_premerge_mean": ratio(s["queue_premerge"].sum(), num_envs * num_steps),
-        "queue_ramp_mean": ratio(s["queue_ramp"].sum(), num_envs * num_steps),
-        "outflow_veh_per_h": ratio(c["exited"], hours),
-        "inflow_veh_per_h": ratio(c["inserted"], hours),
-        "backlog_final_mean": ratio(s["backlog"][-1], num_envs),
-        "mean_abs_accel_mps2": ratio(s["abs_accel_sum"].sum(), veh_steps),
-        "share_above_comfort_pct": ratio(s["above_comfort"].sum(), veh_steps, 100.0),
-        "share_above_acceptable_pct": ratio(s["above_acceptable"].sum(), veh_steps, 100.0),
-        "mean_abs_jerk_mps3": ratio(s["jerk_sum"].sum(), s["jerk_count"].sum()),
-        "lane_changes_per_veh": ratio(c["lane_changes"], c["inserted"]),
+        "queue_accel_lane_mean": _ratio(s["queue_accel"].sum(), num_envs * num_steps),
+        "queue_premerge_mean": _ratio(s["queue_premerge"].sum(), num_envs * num_steps),
+        "queue_ramp_mean": _ratio(s["queue_ramp"].sum(), num_envs * num_steps),
+        "outflow_veh_per_h": _ratio(c["exited"], hours),
+        "inflow_veh_per_h": _ratio(c["inserted"], hours),
+        "backlog_final_mean": _ratio(s["backlog"][-1], num_envs),
+        "mean_abs_accel_mps2": _ratio(s["abs_accel_sum"].sum(), veh_steps),
+        "lane_changes_per_veh": _ratio(c["lane_changes"], c["inserted"]),
         "slot_starved": c.get("slot_starved", 0.0),
     }
+    out.update(comfort_summary(s, ""))
+    if AV_PAST_WARMUP + "active" in s:
+        out.update(comfort_summary(s, AV_PAST_WARMUP))
     if "ramp_arrivals" in s:
         out.update(ramp_demand_summary(s, c, hours))
     return out

@@ -41,6 +41,7 @@ from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours
 from zmerge_jax.methods import ACCELERATE, ACTION_NAMES, GAP, KEEP, LEFT, NUM_ACTIONS, RIGHT, MethodSpec
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
+from zmerge_jax.v2x import EGO_SLICE, NEIGHBOUR_ORDER, NUM_EGO, NUM_NEIGHBOUR_FEATURES, NUM_RSU
 
 PROFILER_REASONS = ("not_allowed", "no_lane", "onto_accel_lane", "occupied", "unsafe")
 
@@ -134,6 +135,59 @@ def profile(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys
                   onto_accel_lane=jnp.sum(bad_accel_lane), occupied=jnp.sum(bad_occupied),
                   unsafe=jnp.sum(bad_unsafe))
     return jnp.where(invalid, KEEP, kind), counts
+
+
+class ObsGeometry(NamedTuple):
+    """What ``feasible_kinds`` needs besides the observation: static numbers of the configuration."""
+    num_lanes: int          # lanes including lane 0 (ramp + acceleration lane)
+    v2v_range: float        # m, the observation's distance scale
+    length: float           # m, vehicle length
+    speed_limit: float      # m/s, the observation's speed scale
+    emergency_decel: float  # m/s^2 (the shield's braking)
+    step_length: float      # s
+    shield: bool
+
+    @classmethod
+    def from_config(cls, cfg) -> "ObsGeometry":
+        return cls(cfg.road.num_lanes, cfg.v2x.v2v_range, cfg.driver.length, cfg.road.speed_limit,
+                   cfg.driver.emergency_decel, cfg.sim.step_length, cfg.agent.shield)
+
+
+def feasible_kinds(obs, geo: ObsGeometry):
+    """(..., 5) bool: the discrete actions ``profile`` would carry out for an agent, read from its observation
+    (..., 42) alone (v2x.observe's layout): every kind but the lane changes always; left/right where the target
+    lane is beside the agent (lane from the ego lane, the ramp joined once the time to the MP is <= 0, never onto
+    the acceleration lane from the mainline), not occupied by the target lane's leader or follower (their
+    distance, within ``length``) and, with the shield, with the emergency gaps to both (their speeds). The
+    method's own mask is applied by the caller. Within float rounding of the observation's normalisation this
+    is the profiler's verdict (tests/test_mask_infeasible.py measures the agreement)."""
+    ego = obs[..., EGO_SLICE]
+    lane = jnp.round(ego[..., 2] * max(geo.num_lanes - 1, 1)).astype(jnp.int32)
+    joined = ego[..., 3] <= 0.0  # x >= merge_start: the sign of the time to the MP is kept by its clipping
+    v = ego[..., 0] * geo.speed_limit
+
+    def side_ok(name_leader: str, target):
+        k = NEIGHBOUR_ORDER.index(name_leader)
+        base = NUM_RSU + NUM_EGO + NUM_NEIGHBOUR_FEATURES * k
+        lead, foll = obs[..., base:base + NUM_NEIGHBOUR_FEATURES], obs[..., base + NUM_NEIGHBOUR_FEATURES:
+                                                                          base + 2 * NUM_NEIGHBOUR_FEATURES]
+        lead_there, foll_there = lead[..., 2] >= 0.0, foll[..., 2] >= 0.0  # lane -1 marks a missing neighbour
+        lead_gap = lead[..., 4] * geo.v2v_range - geo.length   # back of the leader - agent's front
+        foll_gap = -foll[..., 4] * geo.v2v_range - geo.length  # agent's back - follower's front
+        free = ~((lead_there & (lead_gap < 0.0)) | (foll_there & (foll_gap < 0.0)))
+        if geo.shield:
+            b, dt = geo.emergency_decel, geo.step_length
+            v_lead, v_foll = lead[..., 0] * geo.speed_limit, foll[..., 0] * geo.speed_limit
+            free = free & (~lead_there | (lead_gap >= emergency_gap(v, v_lead, b, dt))) \
+                & (~foll_there | (foll_gap >= emergency_gap(v_foll, v, b, dt)))
+        beside = (target >= 1) & (target < geo.num_lanes) & ((jnp.minimum(lane, target) >= 1) | joined)
+        return beside & free
+
+    left = side_ok("left_leader", lane + 1)
+    right = side_ok("right_leader", lane - 1)  # target 0 from the mainline is refused (onto_accel_lane)
+    always = jnp.ones_like(left)
+    by_kind = {LEFT: left, RIGHT: right, ACCELERATE: always, GAP: always, KEEP: always}
+    return jnp.stack([by_kind[k] for k in range(NUM_ACTIONS)], axis=-1)
 
 
 def decode(params: SimParams, veh: VehicleState, kind, action: HybridAction, agents, spec: MethodSpec,

@@ -214,6 +214,9 @@ class AgentConfig:
     multi_pass: bool = _f(False, doc="MP-DQN Q-network")
     shield: bool = _f(False, doc="safety shield: lane changes and accelerations kept collision-free under "
                                  "emergency braking (zmerge_jax/actions.py); off = the paper's profiler")
+    mask_infeasible: bool = _f(False, doc="the greedy choice, the exploring choice and the Double target's argmax "
+                                          "skip the lane changes the action profiler would refuse, read from the "
+                                          "same observation (actions.feasible_kinds; docs/results.md, ablation)")
 
     def check(self, key: str) -> None:
         if not self.gap_min < self.gap_max:

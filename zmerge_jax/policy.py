@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import serialization
 
+from zmerge_jax.actions import ObsGeometry, feasible_kinds
 from zmerge_jax.config import Config, ConfigError, from_dict, to_dict
 from zmerge_jax.methods import KEEP, NUM_ACTIONS, method_spec
 from zmerge_jax.networks import NUM_PARAMS, ParamActor, QNetwork, make_action
@@ -56,6 +57,17 @@ def networks(cfg: Config) -> tuple[ParamActor, QNetwork, tuple]:
     return ParamActor(tuple(a.hidden)), QNetwork(tuple(a.hidden), a.multi_pass), mask
 
 
+def feasibility(cfg: Config) -> ObsGeometry | None:
+    """What masks the profiler's refusals (``agent.mask_infeasible``; ``actions.feasible_kinds``), or None."""
+    return ObsGeometry.from_config(cfg) if cfg.agent.mask_infeasible else None
+
+
+def allowed_kinds(mask, obs, geo: ObsGeometry | None):
+    """(..., 5) bool: the method's ``mask`` and, with ``geo``, the kinds the profiler would carry out for ``obs``."""
+    allowed = jnp.asarray(mask)
+    return allowed if geo is None else allowed & feasible_kinds(obs, geo)
+
+
 def init_networks(actor_net: ParamActor, q_net: QNetwork, obs_dim: int, key) -> tuple[dict, dict]:
     """Fresh (actor, Q) parameters for ``obs_dim`` observations."""
     ka, kq = jax.random.split(key)
@@ -63,11 +75,11 @@ def init_networks(actor_net: ParamActor, q_net: QNetwork, obs_dim: int, key) -> 
     return actor_net.init(ka, obs), q_net.init(kq, obs, jnp.zeros((1, NUM_PARAMS), jnp.float32))
 
 
-def greedy(actor_net: ParamActor, q_net: QNetwork, mask, actor, q, obs):
+def greedy(actor_net: ParamActor, q_net: QNetwork, mask, actor, q, obs, geo: ObsGeometry | None = None):
     """(kind, x, masked Q-values) of the greedy P-DQN policy for a batch of observations (..., D):
-    x = mu(s), k = argmax over the allowed k of Q(s, x)_k."""
+    x = mu(s), k = argmax over the allowed k of Q(s, x)_k (``allowed_kinds``: with ``geo``, also feasible)."""
     x = actor_net.apply(actor, obs)
-    qv = jnp.where(jnp.asarray(mask), q_net.apply(q, obs, x), NEG_INF)
+    qv = jnp.where(allowed_kinds(mask, obs, geo), q_net.apply(q, obs, x), NEG_INF)
     return jnp.argmax(qv, axis=-1).astype(jnp.int32), x, qv
 
 
@@ -94,12 +106,13 @@ def act_packed(agent_fn, obs, agents, capacity: int, limits):
     return action, (rows, valid, obs_rows, kind_rows, x_rows)
 
 
-def greedy_policy(actor_net: ParamActor, q_net: QNetwork, mask, actor, q, limits, capacity: int):
+def greedy_policy(actor_net: ParamActor, q_net: QNetwork, mask, actor, q, limits, capacity: int,
+                  geo: ObsGeometry | None = None):
     """``policy(key, obs, state, params) -> HybridAction``: the greedy P-DQN action for the environment's agents
-    (packed into ``capacity`` rows), keep for every other slot."""
+    (packed into ``capacity`` rows), keep for every other slot; ``geo``: ``greedy``'s."""
     def policy(key, obs, state, params):
         def act(obs_rows):
-            kind, x, _ = greedy(actor_net, q_net, mask, actor, q, obs_rows)
+            kind, x, _ = greedy(actor_net, q_net, mask, actor, q, obs_rows, geo)
             return kind, x
         return act_packed(act, obs, state.agents, min(capacity, obs.shape[0]), limits)[0]
     return policy
@@ -232,4 +245,5 @@ def load_policy(path: str | Path, method: str | None = None, capacity: int | Non
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{path}: the networks do not match its configuration: {err}") from None
     env, _ = MergeEnv.from_config(cfg)
-    return cfg, greedy_policy(actor_net, q_net, mask, actor, q, env.limits, capacity or env.num_agents)
+    return cfg, greedy_policy(actor_net, q_net, mask, actor, q, env.limits, capacity or env.num_agents,
+                              feasibility(cfg))

@@ -2,6 +2,8 @@
 
 - Act: x = mu(s); k = argmax over the allowed k of Q(s, x)_k. Exploration: with probability epsilon a
   uniform allowed k and uniform x in [-1, 1]^P, otherwise x plus Gaussian noise (``param_noise``), clipped.
+  "Allowed": the method's actions and, with ``agent.mask_infeasible``, only those the profiler would carry out
+  (read from the same observation: ``actions.feasible_kinds``), in acting and in the target alike.
 - Target (the paper's Double PDQN): k* = argmax_k Q_online(s', mu_online(s'))_k over the allowed k;
   y = r + gamma (1 - terminal) Q_target(s', mu_target(s'))_{k*}.
 - Q loss: Huber(Q_online(s, x)_k - y), mean over the batch.
@@ -20,7 +22,8 @@ from flax import struct
 
 from zmerge_jax.config import Config
 from zmerge_jax.networks import NUM_PARAMS, ParamActor, QNetwork
-from zmerge_jax.policy import NEG_INF, greedy, init_networks, networks
+from zmerge_jax.actions import ObsGeometry
+from zmerge_jax.policy import NEG_INF, allowed_kinds, feasibility, greedy, init_networks, networks
 from zmerge_jax.training.buffer import Transition
 
 
@@ -49,6 +52,7 @@ class PDQN:
     lr_actor: float
     lr_q: float
     grad_clip: float
+    geo: ObsGeometry | None = None  # agent.mask_infeasible: the profiler's refusals masked (policy.allowed_kinds)
 
     @classmethod
     def from_config(cls, cfg: Config, obs_dim: int) -> "PDQN":
@@ -56,7 +60,7 @@ class PDQN:
         actor_net, q_net, mask = networks(cfg)
         return cls(actor_net=actor_net, q_net=q_net, action_mask=mask, obs_dim=obs_dim,
                    gamma=t.gamma, huber_delta=t.huber_delta, target_update=t.target_update, lr_actor=t.lr_actor,
-                   lr_q=t.lr_q, grad_clip=t.grad_clip)
+                   lr_q=t.lr_q, grad_clip=t.grad_clip, geo=feasibility(cfg))
 
     # -- optimisers ---------------------------------------------------------------------------------
     def _opt(self, lr):
@@ -82,7 +86,7 @@ class PDQN:
     # -- acting -------------------------------------------------------------------------------------
     def greedy(self, actor, q, obs):
         """(kind, x, masked Q-values) of the greedy policy for a batch of observations (..., D)."""
-        return greedy(self.actor_net, self.q_net, self.action_mask, actor, q, obs)
+        return greedy(self.actor_net, self.q_net, self.action_mask, actor, q, obs, self.geo)
 
     def explore(self, key, actor, q, obs, epsilon, param_noise):
         """Epsilon-greedy over k with uniform parameters; Gaussian noise on the parameters otherwise."""
@@ -90,7 +94,8 @@ class PDQN:
         k_eps, k_kind, k_x, k_noise = jax.random.split(key, 4)
         shape = kind.shape
         rand = jax.random.uniform(k_eps, shape) < epsilon
-        rand_kind = jax.random.categorical(k_kind, jnp.where(self.mask, 0.0, NEG_INF), shape=shape)
+        allowed = jnp.broadcast_to(allowed_kinds(self.action_mask, obs, self.geo), shape + (self.mask.shape[-1],))
+        rand_kind = jax.random.categorical(k_kind, jnp.where(allowed, 0.0, NEG_INF), shape=shape)
         rand_x = jax.random.uniform(k_x, shape + (NUM_PARAMS,), minval=-1.0, maxval=1.0)
         noisy_x = jnp.clip(x + param_noise * jax.random.normal(k_noise, x.shape), -1.0, 1.0)
         return (jnp.where(rand, rand_kind, kind).astype(jnp.int32),

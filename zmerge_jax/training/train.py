@@ -202,7 +202,7 @@ class Trainer:
         every agent (no packing limit: an evaluation never falls back to keep)."""
         a = self.agent
         return greedy_policy(a.actor_net, a.q_net, a.action_mask, learner.actor, learner.q, self.env.limits,
-                             self.num_slots)
+                             self.num_slots, a.geo)
 
     def evaluate_reference(self, name: str, key):
         """Per-step metrics of the reference policy ``name`` (``agents.reference.POLICIES``) on the evaluation roads."""

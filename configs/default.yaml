@@ -86,6 +86,7 @@ agent:
   gap_max: 20.0
   multi_pass: false
   shield: false              # safety shield on lane changes and accelerations (actions.py); off = the paper's profiler
+  mask_infeasible: false     # greedy/exploring choice and target skip what the profiler would refuse (actions.feasible_kinds)
 train:
   num_envs: 1   # parallel training environments
   total_steps: 1000000   # vectorised environment steps of the whole run

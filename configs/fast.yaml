@@ -8,6 +8,7 @@ agent:
   hidden: [128, 128]
   multi_pass: false
   shield: true
+  mask_infeasible: true     # lane changes the profiler would refuse are never chosen (docs/results.md, Ablation)
 train:
   num_envs: 32
   max_agent_share: 0.12

@@ -94,7 +94,7 @@ class PDQN:
         k_eps, k_kind, k_x, k_noise = jax.random.split(key, 4)
         shape = kind.shape
         rand = jax.random.uniform(k_eps, shape) < epsilon
-        allowed = jnp.broadcast_to(allowed_kinds(self.action_mask, obs, self.geo), shape + (self.mask.shape[-1],))
+        allowed = allowed_kinds(self.action_mask, obs, self.geo)  # (5,), or (..., 5) per row with the mask
         rand_kind = jax.random.categorical(k_kind, jnp.where(allowed, 0.0, NEG_INF), shape=shape)
         rand_x = jax.random.uniform(k_x, shape + (NUM_PARAMS,), minval=-1.0, maxval=1.0)
         noisy_x = jnp.clip(x + param_noise * jax.random.normal(k_noise, x.shape), -1.0, 1.0)

@@ -25,7 +25,8 @@ reported figures. Definitions (written down once, also in docs/metrics.md):
   (``slot_starved_warning``);
 - comfort: mean |a|, share of vehicle-steps with |a| above ``comfort_accel`` and ``acceptable_accel``,
   mean |jerk| over vehicles present in both steps; the same three (``av_past_warmup_*``) over the AVs past the
-  warm-up zone (front bumper x > ``road.warmup_end``), where no vehicle still accelerates from its insertion.
+  warm-up zone (front bumper x > ``road.warmup_end``), where mainline vehicles accelerate from their insertion
+  speed (ramp AVs count from their insertion at the ramp's start, which lies past the zone).
 """
 from __future__ import annotations
 

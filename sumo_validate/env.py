@@ -29,8 +29,14 @@ Each step:
    ``rollout.env_step_metrics`` (the same per-step metrics as the fast simulator's, the agents' sums
    included) run on the snapshot, with the building of the snapshot, as one compiled call.
 
-Per step there are two compiled calls (the action's profiling and decoding, then everything after SUMO's
-step) and a handful of array transfers; libsumo's setters are called only where a control changes.
+Per step there are two compiled calls (the action's profiling and decoding with the check of the action's
+kinds, then everything after SUMO's step) and a handful of array transfers; libsumo's setters are called only
+where a control changes. Between the compiled calls the ``EnvState`` stays on the device packed as one flat
+array per dtype (``Packing``: three arrays where the state has 50 leaves, each output array of a compiled call
+costing about as much as a small computation on this CPU); ``state`` unpacks it when it is asked for, and
+``on_state`` compiles a function of the state (a policy) that unpacks it inside. ``advance`` is ``step``
+without building the unpacked state and the info dict (``evaluate.run_seed``'s loop); both give the same
+results.
 
 There is no truncation: an evaluation is one run of the scenario's duration. libsumo holds one SUMO per
 process; one ``SumoMergeEnv`` at a time in a process.
@@ -44,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from zmerge_jax.accounting import ramp_events, stops
-from zmerge_jax.actions import PROFILER_REASONS, HybridAction, check_kinds
+from zmerge_jax.actions import NUM_ACTIONS, PROFILER_REASONS, HybridAction, check_kinds
 from zmerge_jax.config import Config
 from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.env import EnvState, MergeEnv
@@ -66,6 +72,37 @@ EVENT_FLAGS = ("exited", "collided", "merged", "merge_success", "inserted")
 
 class TwinError(RuntimeError):
     """The SUMO run left what the twin can represent (more vehicles than slots, an unknown lane)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Packing:
+    """A pytree of fixed structure as one flat array per dtype: ``pack`` and ``unpack`` (pure, for use inside
+    ``jit``) copy the leaves' bits, nothing else, so a packed state gives the results of the state itself."""
+    treedef: object
+    shapes: tuple
+    groups: tuple  # ((dtype, leaf indices), ...)
+
+    @classmethod
+    def of(cls, tree) -> "Packing":
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        dtypes = [jnp.dtype(leaf.dtype) for leaf in leaves]
+        order = sorted(set(dtypes), key=str)
+        return cls(treedef, tuple(tuple(leaf.shape) for leaf in leaves),
+                   tuple((d, tuple(i for i, di in enumerate(dtypes) if di == d)) for d in order))
+
+    def pack(self, tree) -> tuple:
+        leaves = jax.tree_util.tree_leaves(tree)
+        return tuple(jnp.concatenate([jnp.ravel(leaves[i]) for i in idx]) for _, idx in self.groups)
+
+    def unpack(self, packed: tuple):
+        leaves = [None] * len(self.shapes)
+        for (_, idx), flat in zip(self.groups, packed):
+            start = 0
+            for i in idx:
+                size = int(np.prod(self.shapes[i], dtype=np.int64))
+                leaves[i] = flat[start:start + size].reshape(self.shapes[i])
+                start += size
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
 
 def flow_of(vehicle_id: str) -> str:
@@ -90,9 +127,14 @@ class SumoMergeEnv:
         self._build = jax.jit(self._build_state)
         self._act = jax.jit(self._act_step)
         self._after = jax.jit(self._after_step)
+        self._unpack = jax.jit(lambda packed: self._packing.unpack(packed))
         self._row_names: tuple = ()  # env_step_metrics' keys, in the order of the packed row
         self._running = False
-        self.state: EnvState | None = None
+        self._packing: Packing | None = None  # of the EnvState, set by the first reset
+        self._packed: tuple | None = None     # the current EnvState, packed
+        self._outcome_packing: Packing | None = None  # of the step's (reward, done, reward terms), set while tracing
+        self._outcome: tuple | None = None    # the last step's, packed
+        self._state: EnvState | None = None   # the same unpacked, once asked for
 
     # ----------------------------------------------------------------------------------------------
     def _build_state(self, params: SimParams, arrays: dict, backlog, step, next_id, counters: dict) -> SimState:
@@ -108,28 +150,61 @@ class SumoMergeEnv:
                             backlog=backlog, step=step, next_id=next_id,
                             counters=Counters(**{k: jnp.asarray(v, jnp.int32) for k, v in counters.items()}))
 
-    def _act_step(self, params: SimParams, state: EnvState, action: HybridAction):
-        """``MergeEnv.act`` packed for one transfer: ((speed, min_gap) (2, N), (lane change, checked kind) (2, N),
-        (speed mask, agents) (2, N), invalid counts (5,)) with the checked kind -1 for non-agents."""
+    def _act_step(self, params: SimParams, packed: tuple, action: HybridAction):
+        """``MergeEnv.act`` packed for one transfer: (speed, min_gap) (2, N) and the int32 ``ACT_INTS`` (lane
+        change, checked kind -1 for non-agents, speed mask, agents, each (N,), then the invalid counts and the
+        number of agents whose kind is outside 0..4), one after the other."""
+        state = self._packing.unpack(packed)
         control, min_gap, kind, invalid = self.env.act(params, state, action)
-        return (jnp.stack([control.speed, min_gap]), jnp.stack([control.lane_change, jnp.where(state.agents, kind, -1)]),
-                jnp.stack([control.speed_mask, state.agents]), jnp.stack([invalid[k] for k in PROFILER_REASONS]))
+        bad_kind = state.agents & ~jnp.isin(action.kind, jnp.arange(NUM_ACTIONS))  # as check_kinds, in the program
+        ints = [control.lane_change, jnp.where(state.agents, kind, -1), control.speed_mask, state.agents,
+                jnp.stack([invalid[k] for k in PROFILER_REASONS]), jnp.sum(bad_kind)[None]]
+        return jnp.stack([control.speed, min_gap]), jnp.concatenate([a.astype(jnp.int32) for a in ints])
 
-    def _after_step(self, key, params: SimParams, state: EnvState, floats, ints, flags, lane_change, arrivals, backlog,
-                    step, next_id, counters, invalid):
-        """The snapshot from the packed slot arrays (``FLOAT_FIELDS`` ..., ``EVENT_FLAGS`` after ``BOOL_FIELDS``),
-        ``MergeEnv.after_sim_step`` on it and its ``env_step_metrics`` packed as one float32 row."""
-        arrays = {**dict(zip(FLOAT_FIELDS, floats)), **dict(zip(INT_FIELDS, ints)),
+    def _int_sizes(self) -> tuple:
+        """Sizes of the parts of ``_after``'s int32 input: ``INT_FIELDS`` (N each), lane change (N), arrivals
+        and backlog (L each), step, next id, ``Counters`` and the profiler's invalid counts."""
+        n, lanes = self.num_slots, self.num_lanes
+        return (n,) * len(INT_FIELDS) + (n, lanes, lanes, 1, 1, len(COUNTER_NAMES), len(PROFILER_REASONS))
+
+    def _after_step(self, key, params: SimParams, packed: tuple, floats, ints, flags):
+        """The snapshot from the packed slot arrays (``FLOAT_FIELDS`` (4, N); the int32 parts of ``_int_sizes``
+        one after the other; ``BOOL_FIELDS`` then ``EVENT_FLAGS`` (9, N)), ``MergeEnv.after_sim_step`` on it and
+        its ``env_step_metrics`` packed as one float32 row. Returns the observation, the next state and the
+        step's (reward, done, reward terms) packed (``Packing``) and the row."""
+        state = self._packing.unpack(packed)
+        parts = jnp.split(ints, np.cumsum(self._int_sizes())[:-1])
+        *slot_ints, lane_change, arrivals, backlog, step, next_id, counters, invalid = parts
+        arrays = {**dict(zip(FLOAT_FIELDS, floats)), **dict(zip(INT_FIELDS, slot_ints)),
                   **dict(zip(BOOL_FIELDS, flags[:len(BOOL_FIELDS)]))}
         events = StepEvents(lane_change=lane_change, arrivals=arrivals,
                             **dict(zip(EVENT_FLAGS, flags[len(BOOL_FIELDS):])))
-        new_sim = self._build_state(params, arrays, backlog, step, next_id, dict(zip(COUNTER_NAMES, counters)))
+        new_sim = self._build_state(params, arrays, backlog, step[0], next_id[0], dict(zip(COUNTER_NAMES, counters)))
         obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
         info = dict(reward_terms=terms, invalid_actions=dict(zip(PROFILER_REASONS, invalid)), agents=state.agents,
                     events=events, sim_state=new_sim)
         row = env_step_metrics(self.env, params, state, reward, done, info)
         self._row_names = tuple(sorted(row))  # static: set while tracing
-        return obs, next_state, reward, done, terms, jnp.stack([row[k].astype(jnp.float32) for k in self._row_names])
+        self._outcome_packing = Packing.of((reward, done, terms))
+        return (obs, self._packing.pack(next_state), self._outcome_packing.pack((reward, done, terms)),
+                jnp.stack([row[k].astype(jnp.float32) for k in self._row_names]))
+
+    @property
+    def state(self) -> EnvState | None:
+        """The current ``EnvState`` (after ``reset`` or the last step); None before the first ``reset``."""
+        if self._state is None and self._packed is not None:
+            self._state = self._unpack(self._packed)
+        return self._state
+
+    @property
+    def packed_state(self) -> tuple | None:
+        """The current ``EnvState`` packed (``Packing``): the argument of a function compiled by ``on_state``."""
+        return self._packed
+
+    def on_state(self, fn):
+        """``fn(state, *args)`` compiled as ``g(packed_state, *args)``, the state unpacked inside the program
+        (e.g. a policy: ``twin.on_state(lambda s, key, obs, params: policy(key, obs, s, params))``)."""
+        return jax.jit(lambda packed, *args: fn(self._packing.unpack(packed), *args))
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, seed: int = 0):
@@ -150,9 +225,12 @@ class SumoMergeEnv:
         self._counters = {k: 0 for k in COUNTER_NAMES}
         self._backlog = np.zeros(self.num_lanes, np.int32)
         self._step, self._next_id, self.teleports = 0, 0, 0
-        obs, self.state = self._from_sim(self.params, self._build(self.params, self._arrays, self._backlog, np.int32(0),
-                                                                  np.int32(0), self._counters))
-        return obs, self.state
+        obs, state = self._from_sim(self.params, self._build(self.params, self._arrays, self._backlog, np.int32(0),
+                                                             np.int32(0), self._counters))
+        if self._packing is None:
+            self._packing = Packing.of(state)
+        self._packed, self._state = jax.jit(self._packing.pack)(state), state
+        return obs, state
 
     def close(self) -> None:
         if self._running:
@@ -184,26 +262,42 @@ class SumoMergeEnv:
         floats: the fast simulator's per-step row, the agents' sums included), ``vehicle_ids`` (slot -> SUMO id
         before the step). ``checked_kind``, ``agents``, ``invalid_actions`` and ``events`` are NumPy arrays.
         """
+        ids_before = list(self._vid)
+        obs, info = self.advance(key, action)
+        reward, done, terms = self.outcome()
+        info.update(reward_terms=terms, sim_state=self.state.sim, vehicle_ids=ids_before)
+        return obs, self.state, reward, done, info
+
+    def outcome(self) -> tuple:
+        """The last step's ``(reward, done, reward_terms)`` as NumPy arrays (``step`` returns them)."""
+        return self._outcome_packing.unpack(jax.device_get(self._outcome))
+
+    def advance(self, key: jax.Array, action: HybridAction):
+        """``step`` without unpacking what its caller may not need: ``(obs, info)``, the info without
+        ``reward_terms``, ``sim_state`` and ``vehicle_ids`` (``state``, ``packed_state`` and ``outcome()`` hold
+        the new state and the step's reward)."""
         if not self._running:
             raise TwinError("call reset() before step()")
-        state = self.state
-        check_kinds(action.kind, state.agents)  # _act is jitted, where a kind outside 0..4 could not raise
-        floats, ints, flags, invalid = jax.device_get(self._act(self.params, state, action))
-        (speed, min_gap), (lane_change, checked), (speed_mask, agents) = floats, ints, flags
+        (speed, min_gap), ints = jax.device_get(self._act(self.params, self._packed, action))
+        n = self.num_slots
+        lane_change, checked, speed_mask, agents = ints[:4 * n].reshape(4, n)
+        speed_mask, agents, invalid, bad_kinds = speed_mask != 0, agents != 0, ints[4 * n:-1], ints[-1]
+        if bad_kinds:  # an agent's kind outside 0..4: check_kinds names it, before SUMO is touched
+            check_kinds(np.asarray(action.kind), agents)
         self._apply(agents, speed, speed_mask, lane_change, min_gap)
-        ids_before = list(self._vid)
         self.libsumo.simulationStep()
         events = self._read()
         a = self._arrays
-        packed_flags = np.stack([a[k] for k in BOOL_FIELDS] + [getattr(events, k) for k in EVENT_FLAGS])
-        obs, self.state, reward, done, terms, row = self._after(
-            key, self.params, state, np.stack([a[k] for k in FLOAT_FIELDS]), np.stack([a[k] for k in INT_FIELDS]),
-            packed_flags, events.lane_change, events.arrivals, self._backlog, np.int32(self._step),
-            np.int32(self._next_id), np.array([self._counters[k] for k in COUNTER_NAMES], np.int32), invalid)
-        info = dict(reward_terms=terms, invalid_actions=dict(zip(PROFILER_REASONS, invalid)), checked_kind=checked,
-                    agents=agents, events=events, sim_state=self.state.sim,
-                    metrics=dict(zip(self._row_names, np.asarray(row).tolist())), vehicle_ids=ids_before)
-        return obs, self.state, reward, done, info
+        flags = np.stack([a[k] for k in BOOL_FIELDS] + [getattr(events, k) for k in EVENT_FLAGS])
+        ints = np.concatenate([a[k] for k in INT_FIELDS] + [
+            events.lane_change, events.arrivals, self._backlog, np.array([self._step, self._next_id]),
+            np.array([self._counters[k] for k in COUNTER_NAMES]), invalid]).astype(np.int32)
+        obs, self._packed, self._outcome, row = self._after(key, self.params, self._packed,
+                                                            np.stack([a[k] for k in FLOAT_FIELDS]), ints, flags)
+        self._state = None
+        info = dict(invalid_actions=dict(zip(PROFILER_REASONS, invalid)), checked_kind=checked, agents=agents,
+                    events=events, metrics=dict(zip(self._row_names, np.asarray(row).tolist())))
+        return obs, info
 
     def _apply(self, agents, speed, speed_mask, lane_change, min_gap) -> None:
         """The decoded control of the agents, in libsumo (module docstring, step 1): one setter call per change."""

@@ -130,27 +130,32 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
 
     cfg, policy = resolve(spec)
     t_start = time.perf_counter()
-    decide = jax.jit(policy)
     with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
         params = twin.params
-        obs, state = twin.reset(seed)
+        obs, _ = twin.reset(seed)
+        # the policy and the trace read the state packed (SumoMergeEnv.on_state); the observer gets it unpacked
+        decide = twin.on_state(lambda state, key, obs_, p: policy(key, obs_, state, p))
+        trace_fn = twin.on_state(lambda state, p, events: (merge_stats(p, state.sim, events), (
+            state.sim.vehicles.x, state.sim.vehicles.v, state.sim.vehicles.lane, state.sim.vehicles.active)))
         keys = step_keys(jax.random.PRNGKey(seed), twin.num_steps)
         rows, decision_s, step_s, merges, traj = [], [], [], [], []
-        merge_fn = jax.jit(merge_stats)
         for t in range(twin.num_steps):
             key_policy, key_step = keys[t]
+            if observer is not None:
+                state_before, ids_before = twin.state, twin.vehicle_ids
             t0 = time.perf_counter()
-            action = jax.block_until_ready(decide(key_policy, obs, state, params))
+            action = jax.block_until_ready(decide(twin.packed_state, key_policy, obs, params))
             t1 = time.perf_counter()
-            state_before = state
-            obs, state, reward, done, info = twin.step(key_step, action)
+            obs, info = twin.advance(key_step, action)
             rows.append(info["metrics"])  # rollout.env_step_metrics, as floats
             t2 = time.perf_counter()
             if spec.trace:
-                merges.append(jax.device_get(merge_fn(params, info["sim_state"], info["events"])))
-                v = info["sim_state"].vehicles
-                traj.append(jax.device_get((v.x, v.v, v.lane, v.active)))
+                merge, vehicles = jax.device_get(trace_fn(twin.packed_state, params, info["events"]))
+                merges.append(merge)
+                traj.append(vehicles)
             if observer is not None:
+                info.update(reward_terms=twin.outcome()[2], sim_state=twin.state.sim,
+                            vehicle_ids=ids_before)  # as SumoMergeEnv.step's info
                 observer(state_before, action, info)
             decision_s.append(t1 - t0)
             step_s.append(t2 - t0)

@@ -1,4 +1,11 @@
-"""``zmerge reproduce --quick`` end to end with real SUMO: every cell, the figures, resuming, failures, bad input."""
+"""``zmerge reproduce --quick`` end to end with real SUMO: every cell, the figures, resuming, failures, bad input.
+
+One quick run (module fixture) serves every test that needs one. It is kept small: the four methods at two PRs,
+one seed each, 40 s in SUMO and ``TRAIN_STEPS`` of smoke training, since what is checked is the pipeline, not a
+result. Its processes (this one, the interrupted run and every SUMO worker) share one JAX persistent
+compilation cache in a temporary folder, so that a program compiled once (the twin's and a policy's, the same at
+every PR and seed) is not compiled again in the next process; a cache changes no result (the same executable).
+"""
 from __future__ import annotations
 
 import json
@@ -8,33 +15,67 @@ import signal
 import subprocess
 import sys
 
+import jax
 import pytest
 
 pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
 
 from tests.conftest import DEFAULT_CONFIG, ROOT  # noqa: E402
-from zmerge_jax.apps.reproduce import METHODS, REFERENCES  # noqa: E402
+from zmerge_jax.apps.reproduce import LABELS, METHODS, MISSING, RAMP_DEMAND_METRICS, REFERENCES  # noqa: E402
 from zmerge_jax.cli import main  # noqa: E402
 
 DURATION = "40"
 FIRST_SEED = "401"  # development SUMO seeds (docs/seeds.md): 5001 and up are for reported results
 PRS = (0.2, 0.6)
+TRAIN_STEPS = "200"  # two chunks of smoke.yaml's 100 steps: a checkpoint to score, not a learned policy
 FIGURES = ("speed_over_time.png", "space_time.png", "acceleration_profiles.png", "queue_length.png", "decision_time.png")
 pytestmark = pytest.mark.xdist_group("reproduce_quick")  # one worker runs the quick run once (make test: -n 2)
 TIMING = ("wall_s", "decision_ms_p50", "decision_ms_p90", "step_ms_p50", "step_ms_p90")
+CACHE_SETTINGS = {"jax_compilation_cache_dir": None, "jax_persistent_cache_min_compile_time_secs": 0.0,
+                  "jax_persistent_cache_min_entry_size_bytes": 0}  # every program cached (None: the folder)
 
 
 def quick_args(out) -> list[str]:
     return ["reproduce", "--quick", "--out", str(out), "--config", str(DEFAULT_CONFIG), "--duration", DURATION,
-            "--first-sumo-seed", FIRST_SEED, "--train-config", str(ROOT / "configs" / "smoke.yaml"), "--no-progress"]
+            "--first-sumo-seed", FIRST_SEED, "--train-config", str(ROOT / "configs" / "smoke.yaml"),
+            "--train-steps", TRAIN_STEPS, "--no-progress"]
 
 
 def statuses(out) -> dict:
     return {u["name"]: u["status"] for u in json.loads((out / "results.json").read_text())["units"]}
 
 
+def table_rows(table: str, heading: str) -> list[dict]:
+    """The rows of the markdown table under ``heading`` in ``table.md``, as {column: cell}."""
+    lines = table.split(heading + "\n", 1)[1].strip().splitlines()
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines if line.startswith("|")]
+    stop = next((i for i, line in enumerate(lines) if not line.startswith("|")), len(lines))
+    rows = rows[:stop]
+    return [dict(zip(rows[0], r)) for r in rows[2:]]
+
+
 @pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
+def compilation_cache(tmp_path_factory):
+    """One persistent compilation cache for this module's processes: in this one through ``jax.config``, in the
+    ones it starts (which inherit the environment) through the ``JAX_*`` variables; both put back after."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    folder = str(tmp_path_factory.mktemp("jax_cache"))
+    settings = {k: folder if v is None else v for k, v in CACHE_SETTINGS.items()}
+    before = {k: getattr(jax.config, k) for k in settings}
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in settings.items():
+            mp.setenv(k.upper(), str(v))
+            jax.config.update(k, v)
+        compilation_cache.reset_cache()  # JAX decides at its first compile whether a cache is used
+        yield folder
+        for k, v in before.items():
+            jax.config.update(k, v)
+        compilation_cache.reset_cache()
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory, compilation_cache):
     """The quick run interrupted (SIGINT) after its first unit, then finished by a rerun of the same command."""
     out = tmp_path_factory.mktemp("reproduce") / "quick"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -78,6 +119,44 @@ def test_quick_run_fills_every_cell_figure_and_unit(quick_run):
     assert "(paper 23.28 ± 0.78; Δ" in table  # Z-Merge's efficiency at PR 60
     for name in FIGURES:
         assert (out / name).stat().st_size > 10_000, name
+    # beside the success rate, in every table that has it: the ramp demand served and still waiting
+    for heading, labels in (("## Effect of PRs on the performance of Z-Merge and Baselines", METHODS),
+                            ("## Reference policies on the same seeds", REFERENCES)):
+        rows = table_rows(table, heading)
+        assert [r["PR (%)"] for r in rows] == [f"{100 * pr:g}" for pr in PRS]
+        for label in labels:
+            for key, column, fmt in RAMP_DEMAND_METRICS:
+                for r, pr in zip(rows, PRS):
+                    mean = results["aggregate"][label][f"{pr:g}"][key]["mean"]
+                    assert r[f"{LABELS[label]} {column}"] == f"{fmt.format(mean)} ± {fmt.format(0.0)}", (label, column)
+    spread = table_rows(table, "(each seed's mean)")
+    assert all(f"Z-Merge {column}" in spread[0] for _, column, _ in RAMP_DEMAND_METRICS)
+
+
+def test_the_report_of_finished_units_is_redrawn_without_running_a_unit(quick_run, tmp_path, capsys):
+    """The tables of a finished run are rewritten from its units alone (the new columns included), every unit
+    folder and ``unit.json`` left as it was; a figure that old units never recorded shows as ``-``."""
+    out = tmp_path / "redrawn"
+    shutil.copytree(quick_run["out"], out)
+    for name in ["table.md", "results.json", *FIGURES]:
+        (out / name).unlink()
+    old = next(p for p in (out / "units" / "sumo").iterdir() if p.name.startswith("keep-pr0.2-"))
+    record = json.loads((old / "unit.json").read_text())
+    for key, _, _ in RAMP_DEMAND_METRICS:  # as a unit of code before the key existed would hold it
+        del record["result"][key]
+    (old / "unit.json").write_text(json.dumps(record))
+    units = {p: p.read_bytes() for p in sorted((out / "units").glob("*/*/unit.json"))}
+    assert main(quick_args(out)) == 0
+    assert "\ndone   " not in "\n" + capsys.readouterr().err  # no unit ran
+    assert set(statuses(out).values()) == {"cached"}
+    assert {p: p.read_bytes() for p in sorted((out / "units").glob("*/*/unit.json"))} == units
+    for name in FIGURES:
+        assert (out / name).is_file(), name
+    rows = table_rows((out / "table.md").read_text(), "## Reference policies on the same seeds")
+    for _, column, _ in RAMP_DEMAND_METRICS:
+        assert rows[0][f"keep {column}"] == MISSING  # PR 20: the unit without the key
+        assert rows[1][f"keep {column}"] not in (MISSING, "n/a")  # PR 60
+        assert rows[0][f"rule {column}"] not in (MISSING, "n/a")
 
 
 def test_a_rerun_skips_every_unit(quick_run, capsys):

@@ -74,8 +74,14 @@ PAPER_KEYS = ("average_speed_mps", "av_collision_rate_pct", "ramp_success_rate_p
 PAPER_DECISION_MS = dict(mean=11.70, p90_below=16.0)  # the paper's per-step decision time (M4 Pro, 6,000 steps)
 
 # Tables of table.md: (title, [(summary key, column label, format)]); a metric is one more entry of a list.
-MAIN_METRICS = [("average_speed_mps", "Efficiency (m/s)", "{:.2f}"), ("av_collision_rate_pct", "Safety (%)", "{:.2f}"),
-                ("ramp_success_rate_pct", "Succ. rate (%)", "{:.1f}")]
+PAPER_METRICS = [("average_speed_mps", "Efficiency (m/s)", "{:.2f}"), ("av_collision_rate_pct", "Safety (%)", "{:.2f}"),
+                 ("ramp_success_rate_pct", "Succ. rate (%)", "{:.1f}")]
+# Beside the success rate, which counts only resolved ramp vehicles (docs/metrics.md): the ramp demand served
+RAMP_DEMAND_METRICS = [("ramp_served_veh_per_h", "ramp served (veh/h)", "{:.0f}"),
+                       ("ramp_waiting_share_pct", "ramp waiting (%)", "{:.1f}")]
+MAIN_METRICS = PAPER_METRICS + RAMP_DEMAND_METRICS
+MISSING = "-"                           # a cell whose finished units never recorded the key (units of older code)
+NO_RESULT = "n/a"                       # a cell without a finished unit, or with no finite value
 TABLES = [
     ("Queue length (vehicles below 2 m/s, mean over time)",
      [("queue_premerge_mean", "pre-merging", "{:.2f}"), ("queue_accel_lane_mean", "acceleration lane", "{:.2f}"),
@@ -429,7 +435,10 @@ def run(plan: Plan, show_progress: bool = True) -> dict:
             s = result
             what = (f"step {s['step']}, {s['wall_s'] / 60:.1f} min" if u.kind == "train" else
                     f"speed {s.get('average_speed_mps', math.nan):.2f} m/s, success "
-                    f"{s.get('ramp_success_rate_pct', math.nan):.1f} %, AV collisions {s.get('av_collision_rate_pct', math.nan):.2f} %")
+                    f"{s.get('ramp_success_rate_pct', math.nan):.1f} % (ramp served "
+                    f"{s.get('ramp_served_veh_per_h', math.nan):.0f} veh/h, waiting "
+                    f"{s.get('ramp_waiting_share_pct', math.nan):.1f} %), AV collisions "
+                    f"{s.get('av_collision_rate_pct', math.nan):.2f} %")
             say(f"done   {u.name}: {what}")
         else:
             u.status, u.error = "failed", error
@@ -496,8 +505,9 @@ def collect(plan: Plan, units: list[Unit], wall_s: float, interrupted: bool) -> 
     for label in plan.methods + REFERENCES:
         for pr in plan.prs:
             cell_units = [u for u in finished if u.label == label and u.pr == pr]
-            if cell_units:
-                agg.setdefault(label, {})[_pr_text(pr)] = {k: aggregate_cell(cell_units, k) for k in keys}
+            if cell_units:  # a key none of the cell's units recorded stays out of the cell (tables: MISSING)
+                agg.setdefault(label, {})[_pr_text(pr)] = {k: aggregate_cell(cell_units, k) for k in keys
+                                                           if any(k in u.result for u in cell_units)}
     return dict(
         command="zmerge reproduce", plan={k: (list(v) if isinstance(v, tuple) else str(v) if isinstance(v, Path) else v)
                                           for k, v in dataclasses.asdict(plan).items()},
@@ -511,9 +521,20 @@ def collect(plan: Plan, units: list[Unit], wall_s: float, interrupted: bool) -> 
                                          for m, rows in PAPER_TABLE.items()}, decision_ms=PAPER_DECISION_MS))
 
 
-def _fmt(cell: dict | None, fmt: str) -> str:
+def _cell(agg: dict, label: str, pr: float, key: str):
+    """The aggregate of ``key`` in the cell (label, PR): None without a finished unit there, ``MISSING`` when
+    the cell's units hold no value of ``key`` (a unit written before the key was recorded)."""
+    cell = agg.get(label, {}).get(_pr_text(pr))
+    if cell is None:
+        return None
+    return cell.get(key, MISSING)
+
+
+def _fmt(cell, fmt: str) -> str:
+    if cell is MISSING:
+        return MISSING
     if not cell or not math.isfinite(cell["mean"]):
-        return "n/a"
+        return NO_RESULT
     return f"{fmt.format(cell['mean'])} ± {fmt.format(cell['std'])}"
 
 
@@ -525,12 +546,12 @@ def _table(rows_labels, prs, agg, metrics, paper=False) -> list[str]:
         cells = [f"{100 * pr:g}"]
         for lb in rows_labels:
             for key, _, fmt in metrics:
-                cell = agg.get(lb, {}).get(_pr_text(pr), {}).get(key)
+                cell = _cell(agg, lb, pr, key)
                 text = _fmt(cell, fmt)
                 ref = PAPER_TABLE.get(lb, {}).get(round(pr, 4)) if paper else None
                 if ref is not None and key in PAPER_KEYS:
                     m, s = ref[PAPER_KEYS.index(key)]
-                    diff = cell["mean"] - m if cell and math.isfinite(cell["mean"]) else math.nan
+                    diff = cell["mean"] - m if isinstance(cell, dict) and math.isfinite(cell["mean"]) else math.nan
                     text += f" (paper {fmt.format(m)} ± {fmt.format(s)}; Δ {diff:+.2f})"
                 cells.append(text)
         lines.append("| " + " | ".join(cells) + " |")
@@ -544,8 +565,8 @@ def _spread_table(methods, prs, agg, metrics) -> list[str]:
         cells = [f"{100 * pr:g}"]
         for m in methods:
             for key, _, fmt in metrics:
-                c = agg.get(m, {}).get(_pr_text(pr), {}).get(key)
-                cells.append("n/a" if not c or "train_seed_means" not in c else
+                c = _cell(agg, m, pr, key)
+                cells.append(c if c is MISSING else NO_RESULT if not c or "train_seed_means" not in c else
                              f"{fmt.format(c['train_seed_std'])} ({', '.join(fmt.format(v) for v in c['train_seed_means'])})")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
@@ -563,7 +584,12 @@ def format_tables(plan: Plan, results: dict) -> str:
            + (f", at most {plan.train_minutes:g} min" if plan.train_minutes else "")
            + f", PR in training: {'drawn per episode from U(%g, %g)' % (min(plan.prs), max(plan.prs)) if plan.train_pr == 'range' else 'fixed at ' + plan.train_pr}.",
            "Each cell: ours (paper's mean ± std; Δ = ours - paper's mean). Efficiency: average speed of all vehicles on "
-           "the segment; safety: AV collision rate; success: ramp vehicles merged of those resolved.", "",
+           "the segment; safety: AV collision rate; success: ramp vehicles merged without stopping or colliding, of those "
+           "resolved (merged, stopped or collided). Beside it, as the success rate leaves out the ramp vehicles that "
+           "never got to merge "
+           "(docs/metrics.md): ramp served = ramp vehicles that reached the mainline per simulated hour; ramp waiting "
+           "= % of the ramp arrivals still waiting at the end (on the ramp or the acceleration lane unresolved, or "
+           "never inserted).", "",
            "## Effect of PRs on the performance of Z-Merge and Baselines", ""]
     out += _table(methods, plan.prs, agg, MAIN_METRICS, paper=True)
     out += ["", f"### Spread between training seeds: std of the {n_t} training seeds' means (each seed's mean)", ""]
@@ -578,7 +604,8 @@ def format_tables(plan: Plan, results: dict) -> str:
             f"{PAPER_DECISION_MS['p90_below']:g} ms; the nearest of ours is the closed-loop step."]
     failed = results["failed"]
     out += ["", "---", f"Units: {sum(u['status'] in ('done', 'cached') for u in results['units'])} finished of "
-            f"{len(results['units'])}; failed: {len(failed)}."]
+            f"{len(results['units'])}; failed: {len(failed)}. Cells: {NO_RESULT} = no finished unit (or no finite "
+            f"value); {MISSING} = the cell's units did not record the figure (units written by older code)."]
     for f in failed:
         out.append(f"- FAILED `{f['name']}`: {f['error']}")
     return "\n".join(out) + "\n"

@@ -127,6 +127,23 @@ def test_av_actions_are_carried_out_in_sumo_as_decoded(quiet_twin):
     assert c["ramp_merged"] == 1 and c["ramp_success"] == 1 and c["lane_changes"] == 1
 
 
+def test_an_agent_kind_outside_0_to_4_is_refused_before_sumo_steps(quiet_twin):
+    """The twin counts such kinds in its compiled profiling call; ``check_kinds`` then names them, SUMO untouched.
+    A non-agent's kind is not looked at."""
+    twin = quiet_twin
+    twin.reset(seed=1)
+    add(twin, "agent", "main", 1, 100.0, 20.0)
+    add(twin, "human", "main", 0, 100.0, 20.0, "hv")
+    _, state, *_ = twin.step(KEY, actions(twin, {}))
+    assert bool(state.agents[slot_of(twin, "agent")]) and not bool(state.agents[slot_of(twin, "human")])
+    twin.step(KEY, actions(twin, {"human": 9}))  # not an agent: passes
+    time_before = twin.libsumo.simulation.getTime()
+    for bad in (5, -1):
+        with pytest.raises(ValueError, match="action.kind must be an integer in 0..4"):
+            twin.step(KEY, actions(twin, {"agent": bad}))
+    assert twin.libsumo.simulation.getTime() == time_before
+
+
 def test_collision_and_ramp_accounting_on_a_scripted_scenario(quiet_twin):
     twin = quiet_twin
     twin.reset(seed=1)

@@ -127,6 +127,7 @@ class SumoMergeEnv:
         self._build = jax.jit(self._build_state)
         self._act = jax.jit(self._act_step)
         self._after = jax.jit(self._after_step)
+        self._pack = jax.jit(lambda state: self._packing.pack(state))
         self._unpack = jax.jit(lambda packed: self._packing.unpack(packed))
         self._row_names: tuple = ()  # env_step_metrics' keys, in the order of the packed row
         self._running = False
@@ -151,9 +152,9 @@ class SumoMergeEnv:
                             counters=Counters(**{k: jnp.asarray(v, jnp.int32) for k, v in counters.items()}))
 
     def _act_step(self, params: SimParams, packed: tuple, action: HybridAction):
-        """``MergeEnv.act`` packed for one transfer: (speed, min_gap) (2, N) and the int32 ``ACT_INTS`` (lane
-        change, checked kind -1 for non-agents, speed mask, agents, each (N,), then the invalid counts and the
-        number of agents whose kind is outside 0..4), one after the other."""
+        """``MergeEnv.act`` packed for one transfer: (speed, min_gap) (2, N) float32, and one int32 array of the
+        lane change, the checked kind (-1 for non-agents), the speed mask and the agents (N each), then the
+        invalid counts (``PROFILER_REASONS``) and the number of agents whose kind is outside 0..4."""
         state = self._packing.unpack(packed)
         control, min_gap, kind, invalid = self.env.act(params, state, action)
         bad_kind = state.agents & ~jnp.isin(action.kind, jnp.arange(NUM_ACTIONS))  # as check_kinds, in the program
@@ -229,7 +230,7 @@ class SumoMergeEnv:
                                                              np.int32(0), self._counters))
         if self._packing is None:
             self._packing = Packing.of(state)
-        self._packed, self._state = jax.jit(self._packing.pack)(state), state
+        self._packed, self._state = self._pack(state), state
         return obs, state
 
     def close(self) -> None:

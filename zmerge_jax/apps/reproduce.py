@@ -586,8 +586,7 @@ def format_tables(plan: Plan, results: dict) -> str:
            "Each cell: ours (paper's mean ± std; Δ = ours - paper's mean). Efficiency: average speed of all vehicles on "
            "the segment; safety: AV collision rate; success: ramp vehicles merged without stopping or colliding, of those "
            "resolved (merged, stopped or collided). Beside it, as the success rate leaves out the ramp vehicles that "
-           "never got to merge "
-           "(docs/metrics.md): ramp served = ramp vehicles that reached the mainline per simulated hour; ramp waiting "
+           "never got to merge (docs/metrics.md): ramp served = ramp vehicles that reached the mainline per simulated hour; ramp waiting "
            "= % of the ramp arrivals still waiting at the end (on the ramp or the acceleration lane unresolved, or "
            "never inserted).", "",
            "## Effect of PRs on the performance of Z-Merge and Baselines", ""]

@@ -64,14 +64,18 @@ def reference_kernel(sim: Simulator, params, num_steps: int):
     return jax.jit(jax.vmap(one))
 
 
+CLOCKS = {"wall": time.perf_counter, "process": time.process_time}  # process: this process's CPU time, all threads
+CLOCK = CLOCKS["wall"]
+
+
 def time_call(fn, *args, repeat=3):
     jax.block_until_ready(fn(*args))  # compile / warm
     best = float("inf")
     out = None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         out = jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, CLOCK() - t0)
     return best, out
 
 
@@ -92,7 +96,7 @@ def profile_stages(sim: Simulator, params, states):
         "plan speeds (own lane from the sort, 1 search, IDM)": lambda s, k, e: sim.plan_speeds(
             params, s.vehicles, s.sorted_keys, control)[0],
         "lane changes (2 searches)": lambda s, k, e: lane_changes(params, sim.layout, s.vehicles, s.sorted_keys,
-                                                                  control).direction,
+                                                                  control, accel_slots=sim.accel_slots).direction,
         "insertion (SUMO insertion speed, 32 iterations)": lambda s, k, e: insert_arrivals(
             k, k, params, s.vehicles, s.backlog, s.next_id, s.step, sim.num_lanes, ~s.vehicles.active)[1],
         "metrics": lambda s, k, e: step_metrics(params, s, s, e, sim.num_lanes),
@@ -118,7 +122,11 @@ def main(argv=None):
     parser.add_argument("--host-devices", type=int, default=1,
                         help="split the CPU into this many XLA devices and shard the environments over them")
     parser.add_argument("--repeat", type=int, default=3, help="timed repetitions per size (best is kept)")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="wall time, or this process's CPU time (steadier on a shared machine; same clock for both)")
     args = parser.parse_args(argv)
+    global CLOCK
+    CLOCK = CLOCKS[args.clock]
 
     cfg = load_config(args.config, ["traffic.penetration_rate=0.0", *args.set])
     sim, params = Simulator.from_config(cfg)
@@ -145,7 +153,7 @@ def main(argv=None):
                   f"reference {row['reference_vehicle_steps_per_s'] / 1e6:.2f} M (ratio {row['ratio_to_reference']:.2f})",
                   flush=True)
     result = dict(benchmark="sim_throughput", date=time.strftime("%Y-%m-%d"), machine=machine(),
-                  jax=jax.__version__, config=args.config, rows=rows)
+                  jax=jax.__version__, config=args.config, clock=args.clock, rows=rows)
     if args.profile:
         prof = profile_stages(sim, params, states)
         result["profile_us_per_env_step"] = {k: v * 1e6 for k, v in prof.items()}

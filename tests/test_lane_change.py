@@ -147,3 +147,45 @@ def test_controlled_vehicles_follow_the_hook(small, quiet_params):
     state = sim.state_from_arrays(quiet_params, [100.0], [20.0], [1], is_av=[True])
     new, _ = step(KEY, state, quiet_params, control)
     assert float(new.vehicles.v[0]) == 10.0 and int(new.vehicles.lane[0]) == 2
+
+
+def test_advice_on_the_acceleration_lanes_candidates_equals_advice_on_every_slot(full):
+    """The strategic advice computed on the acceleration lane's (and lane 1's merging-zone) candidates only
+    (``Simulator.accel_slots``) gives every slot the same lane change, advice and blocking-follower request as
+    the same model computed on all 128 slots, on states of a congested merge (the acceleration lane full)."""
+    import dataclasses
+
+    from zmerge_jax.dynamics import strategic
+    from zmerge_jax.dynamics.lane_change import lane_changes
+
+    sim, params, _ = full
+    assert 0 < sim.accel_slots == strategic.accel_lane_capacity(100.0, 5.0) < sim.num_slots
+    params = params.replace(traffic=params.traffic.replace(mainline_flow=params.traffic.mainline_flow * 1.25,
+                                                           ramp_flow=params.traffic.ramp_flow * 2.0))
+    control = VehicleControl.none(sim.num_slots)
+    everyone = dataclasses.replace(sim, accel_slots=0)
+    too_few = 2  # fewer candidates than the lane holds: some advice is lost (the comparison can fail)
+
+    def body(state, key):
+        new, _ = sim.step(key, state, params)
+        # the lane-change phase's input of the next step: the moved, collision-free state is what lane_changes
+        # sees; here its own keys of the post-step state stand in (sorted, the same invariants)
+        veh, keys = new.vehicles, new.sorted_keys
+        a = lane_changes(params, sim.layout, veh, keys, control, sim.driver_model, sim.accel_slots)
+        b = lane_changes(params, everyone.layout, veh, keys, control, everyone.driver_model, everyone.accel_slots)
+        c = lane_changes(params, sim.layout, veh, keys, control, sim.driver_model, too_few)
+        on_lane = jnp.sum(veh.active & (veh.lane == 0) & (veh.x >= params.road.merge_start))
+        lost = jnp.sum(jnp.isfinite(b.lc_advice) != jnp.isfinite(c.lc_advice))
+        return new, (a.direction, b.direction, a.lc_advice, b.lc_advice, a.merge_blocked, b.merge_blocked, on_lane, lost)
+
+    state = sim.reset(KEY, params)
+    _, (da, db, aa, ab, ma, mb, on_lane, lost) = jax.jit(
+        lambda s: jax.lax.scan(body, s, jax.random.split(KEY, 1500)))(state)
+    assert int(on_lane.max()) >= 5  # the candidates were exercised on a crowded acceleration lane
+    assert int(lost.sum()) > 0      # ... where two candidates are too few
+    assert int(jnp.sum(jnp.isfinite(ab))) > 100  # advice was given
+    np.testing.assert_array_equal(np.asarray(da), np.asarray(db))
+    np.testing.assert_array_equal(np.asarray(ma), np.asarray(mb))
+    np.testing.assert_array_equal(np.isfinite(np.asarray(aa)), np.isfinite(np.asarray(ab)))
+    finite = np.isfinite(np.asarray(ab))
+    np.testing.assert_array_equal(np.asarray(aa)[finite], np.asarray(ab)[finite])

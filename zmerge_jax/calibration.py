@@ -111,6 +111,8 @@ class FastRunner:
         self.cfg, self.demands, self.envs = base, tuple(demands), envs
         self.sim, self.params = Simulator.from_config(base)
         self.names = cfg.calibrate.params
+        if "length" in self.names:  # shorter vehicles fit more on the acceleration lane: advice for every slot
+            self.sim = dataclasses.replace(self.sim, accel_slots=0)
         self.num_steps = int(round(duration / base.sim.step_length))
         self.key = jax.random.PRNGKey(seed)
 

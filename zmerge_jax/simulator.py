@@ -40,6 +40,7 @@ class Simulator:
     block_envs: int = 0     # ``ChunkedRollout``: environments per block of a chunk (0: all at once)
     driver_model: str = "idm"   # driver.model: the human drivers' car following (idm | krauss)
     depart_speed: str = "max"   # traffic.depart_speed: insertion at the highest safe speed or only at the desired one
+    accel_slots: int = 0    # vehicles the acceleration lane holds at most (strategic.accel_lane_capacity; 0: all slots)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
@@ -47,7 +48,9 @@ class Simulator:
         sim = cls(num_slots=cfg.traffic.max_vehicles, num_lanes=cfg.road.num_lanes, view_slots=c.view_slots,
                   small_view_slots=c.small_view_slots,
                   view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs,
-                  driver_model=cfg.driver.model, depart_speed=cfg.traffic.depart_speed)
+                  driver_model=cfg.driver.model, depart_speed=cfg.traffic.depart_speed,
+                  accel_slots=strategic.accel_lane_capacity(cfg.road.accel_lane_end - cfg.road.merge_start,
+                                                            cfg.surrogate.apply(cfg.driver).length))
         if cfg.road.length + 50.0 > sim.layout.max_x:
             raise ValueError(f"road.length {cfg.road.length} too long for the packed keys (max {sim.layout.max_x:.0f} m)")
         return sim, make_params(cfg)
@@ -71,7 +74,7 @@ class Simulator:
     def view_of(self, view_slots: int) -> "Simulator":
         """The simulator of a compacted view of ``view_slots`` slots, with this road's key layout."""
         return Simulator(num_slots=view_slots, num_lanes=self.num_lanes, key_slots=self.key_slots or self.num_slots,
-                         driver_model=self.driver_model, depart_speed=self.depart_speed)
+                         driver_model=self.driver_model, depart_speed=self.depart_speed, accel_slots=self.accel_slots)
 
     # ----------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, params: SimParams) -> SimState:
@@ -223,7 +226,7 @@ class Simulator:
         keys = compact(moved_keys, ~take(gone, layout.slot(moved_keys)) & (layout.lane(moved_keys) < self.num_lanes))
 
         # 2. Lane changes (once, after movement).
-        lc = lane_changes(params, layout, veh, keys, control, self.driver_model)
+        lc = lane_changes(params, layout, veh, keys, control, self.driver_model, self.accel_slots)
         new_lane = veh.lane + lc.direction
         veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
                           keep_right=lc.keep_right, merge_blocked=lc.merge_blocked,

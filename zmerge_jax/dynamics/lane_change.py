@@ -87,8 +87,12 @@ def gap_tests(params: SimParams, veh: VehicleState, leader: Neighbour, follower:
 
 
 def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys,
-                 control: VehicleControl, model: str = "idm") -> LaneChangeResult:
-    """Decide this step's lane changes on the post-movement state (``sorted_keys`` matches ``veh``)."""
+                 control: VehicleControl, model: str = "idm", accel_slots: int = 0) -> LaneChangeResult:
+    """Decide this step's lane changes on the post-movement state (``sorted_keys`` matches ``veh``).
+
+    ``accel_slots`` (static): at least the number of vehicles the acceleration lane holds at once
+    (``strategic.accel_lane_capacity``); the strategic advice is computed for that many of lane 0's most
+    downstream vehicles and one more of lane 1's from the merging point on (0: for every slot)."""
     d, road = params.driver, params.road
     dt = params.sim.step_length
     num_lanes = layout.num_lanes
@@ -111,7 +115,13 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     lookahead = jnp.where(veh.active, strategic.update_lookahead(veh.lookahead_speed, veh.v, dt), 0.0)
     urgent, remaining, left_space = strategic.urgency(params, veh, lookahead, strategic_left & hv)
     lead_ok_l, foll_ok_l = gap_tests(params, veh, l_lead, l_foll, model)
-    advice = strategic.merge_advice(params, veh, urgent, remaining, left_space, l_lead, l_foll, lead_ok_l,
+    n = veh.x.shape[-1]
+    if 0 < accel_slots < n:  # static: the acceleration lane's vehicles, and lane 1's beside it (one more)
+        q, q_valid = strategic.downstream_of_lane(layout, sorted_keys, 0, accel_slots)
+        q1, q1_valid = strategic.lane_from(layout, sorted_keys, 1, road.merge_start, min(accel_slots + 1, n))
+    else:
+        q, q_valid = q1, q1_valid = slots, jnp.ones((n,), bool)
+    advice = strategic.merge_advice(params, veh, q, q_valid, urgent, remaining, left_space, l_lead, l_foll, lead_ok_l,
                                     foll_ok_l, v0, idm.free_term(d, veh.v, v0))
     mainline = veh.active & (lane >= 1)
     hv_right_ok = right_adj & (right_lane >= 1)  # HVs never move onto the acceleration lane
@@ -153,12 +163,12 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     safe_left = lead_ok_l & foll_ok_l
     safe_right = is_safe(params, veh, r_lead, r_foll, model)
     blocked_now = hv & strategic_go & ~safe_left
-    lc_advice = jnp.minimum(advice.advice, strategic.slow_down_for_blocked(params, veh, blocked_now, r_lead, v0, free))
+    lc_advice = strategic.collect(n, (advice.dest, advice.value),
+                                  strategic.slow_down_for_blocked(params, veh, q1, q1_valid, blocked_now, r_lead, v0, free))
     go_left = hv & want_left & safe_left
     go_right = hv & want_right & safe_right
     direction = jnp.where(go_left, 1, jnp.where(go_right, -1, 0)).astype(jnp.int32)
 
-    n = veh.x.shape[-1]
     target_leader = jnp.where(go_left, jnp.where(l_lead.exists, l_lead.slot, n),
                               jnp.where(r_lead.exists, r_lead.slot, n))
     gap_id = jnp.where(direction != 0, (lane + direction) * (n + 1) + target_leader, num_lanes * (n + 1))

@@ -37,6 +37,7 @@ standing merger needs a follower gap of ``secure_gap(v_follower, 0)`` and no lea
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -44,7 +45,7 @@ import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.gather import scatter_min, take
-from zmerge_jax.dynamics.neighbours import Neighbour
+from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, count_at_most
 from zmerge_jax.types import DriverParams, SimParams, VehicleState
 
 # MSLCM_LC2013's constants (#defines there, not vType parameters)
@@ -60,9 +61,10 @@ POSITION_EPS = 0.1                  # m, SUMO's POSITION_EPS
 
 
 class MergeAdvice(NamedTuple):
-    """LC2013 speed advice for the next step (inf: none) and who was asked to make room."""
+    """LC2013 speed advice for the next step, as (slot, speed) pairs for ``collect``, and who was asked."""
 
-    advice: jax.Array              # (N,) lowest advised next speed of each slot, only advice >= its vMin
+    dest: jax.Array                # (M,) int32 slot each advice is for (>= N: none)
+    value: jax.Array               # (M,) advised next speed, only advice >= that slot's vMin (inf: none)
     blocking_follower: jax.Array   # (N,) bool, asked as the blocking follower of an urgent merger
 
 
@@ -102,28 +104,67 @@ def urgency(params: SimParams, veh: VehicleState, lookahead, wants: jax.Array):
     return urgent, remaining, left_space
 
 
-def merge_advice(params: SimParams, veh: VehicleState, urgent, remaining, left_space, lead: Neighbour,
+def accel_lane_capacity(lane_length: float, vehicle_length: float) -> int:
+    """Most vehicles that fit on an acceleration lane of ``lane_length`` m at once: vehicles of one lane do not
+    overlap (an overlap is removed as a collision before the lane changes), so at most one per
+    ``vehicle_length`` m, plus one at the far end. Static: sizes the candidates of ``merge_advice``."""
+    return int(math.floor(lane_length / vehicle_length)) + 1
+
+
+def downstream_of_lane(layout: KeyLayout, sorted_keys, lane: int, k: int):
+    """(slots (k,), valid (k,)): the ``k`` most downstream vehicles of ``lane`` in ``sorted_keys`` (upstream
+    first); ``valid`` is False where the lane holds fewer (those slots are 0)."""
+    lane_unit = 1 << (layout.x_bits + layout.slot_bits)
+    end = count_at_most(sorted_keys, jnp.asarray((lane + 1) * lane_unit - 1, jnp.int32))  # entries of lanes <= lane
+    start = count_at_most(sorted_keys, jnp.asarray(lane * lane_unit - 1, jnp.int32)) if lane > 0 else 0
+    pos = end - k + jnp.arange(k, dtype=jnp.int32)
+    valid = pos >= start
+    return jnp.where(valid, layout.slot(take(sorted_keys, jnp.maximum(pos, 0))), 0), valid
+
+
+def lane_from(layout: KeyLayout, sorted_keys, lane: int, x, k: int):
+    """(slots (k,), valid (k,)): the first ``k`` vehicles of ``lane`` in ``sorted_keys`` at or ahead of ``x``
+    (from its quantum on, upstream first); ``valid`` is False past the lane's last one."""
+    n = sorted_keys.shape[-1]
+    first_key = layout.pack(jnp.asarray(lane, jnp.int32), jnp.asarray(x), jnp.asarray(0, jnp.int32))
+    pos = count_at_most(sorted_keys, first_key - 1) + jnp.arange(k, dtype=jnp.int32)
+    keys = take(sorted_keys, jnp.minimum(pos, n - 1))
+    valid = (pos < n) & (layout.lane(keys) == lane)
+    return jnp.where(valid, layout.slot(keys), 0), valid
+
+
+def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remaining, left_space, lead: Neighbour,
                  foll: Neighbour, lead_ok, foll_ok, v0, free) -> MergeAdvice:
     """informLeader / informFollower of every ``urgent`` merger (module docstring), as next-step advice.
 
-    ``lead``/``foll``: the lane-1 leader and follower of each slot; ``lead_ok``/``foll_ok``: the gap tests.
+    ``q`` (K,): the slots that may be urgent (every urgent slot must be among them where ``q_valid``; e.g. the
+    acceleration lane's, ``downstream_of_lane``): the advice is computed on these K, for ``collect`` to
+    scatter to the N slots. The other arguments are per slot (N,): ``lead``/``foll`` the lane-1 leader and follower of
+    each slot, ``lead_ok``/``foll_ok`` the gap tests, ``free`` the IDM free term.
     """
     d = params.driver
     dt = params.sim.step_length
     n = veh.x.shape[-1]
-    x, v, L = veh.x, veh.v, d.length
+
+    def at_q(values):
+        return take(values, q)
+
+    x, v, L, min_gap = at_q(veh.x), at_q(veh.v), d.length, at_q(veh.min_gap)
+    urgent = q_valid & at_q(urgent)
+    remaining, left_space, free_q = at_q(remaining), at_q(left_space), at_q(free)
+    lead_exists, foll_exists = at_q(lead.exists), at_q(foll.exists)
     vmin = min_next_speed(d, v, dt)
-    blocked_lead = urgent & lead.exists & ~lead_ok
-    blocked_foll = urgent & foll.exists & ~foll_ok
+    blocked_lead = urgent & lead_exists & ~at_q(lead_ok)
+    blocked_foll = urgent & foll_exists & ~at_q(foll_ok)
 
     # --- informLeader ------------------------------------------------------------------------------
-    planned = jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free))
-    li = jnp.maximum(lead.slot, 0)
+    planned = jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free_q))
+    li = jnp.maximum(at_q(lead.slot), 0)
     v_l, a_l = take(veh.v, li), take(veh.accel, li)
-    gap_l = take(x, li) - L - x - veh.min_gap
+    gap_l = take(veh.x, li) - L - x - min_gap
     neigh_next_speed = v_l - dt * jnp.maximum(1.0, -a_l)
     neigh_next_gap = gap_l + dt * (neigh_next_speed - planned)
-    target = jnp.maximum(vmin, _follow(d, v, neigh_next_gap, neigh_next_speed, v0, veh.min_gap, dt, free))
+    target = jnp.maximum(vmin, _follow(d, v, neigh_next_gap, neigh_next_speed, v0, min_gap, dt, free_q))
     overtake_dist = jnp.maximum(0.0, gap_l + (L + take(veh.min_gap, li)) + L + idm.secure_gap(d, v_l, v))
     dv = planned - v_l
     overtake_time = jnp.where(dv > 0, overtake_dist / jnp.maximum(dv, idm.NUMERICAL_EPS), remaining + 1.0)
@@ -134,17 +175,17 @@ def merge_advice(params: SimParams, veh: VehicleState, urgent, remaining, left_s
     fall_speed = jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
     slows = target < v
     own = jnp.where(blocked_lead & cannot_overtake, jnp.where(slows, fall_speed, target),
-                    jnp.where(urgent & lead.exists & ~blocked_lead, target, jnp.inf))
+                    jnp.where(urgent & lead_exists & ~blocked_lead, target, jnp.inf))
     planned = jnp.where(blocked_lead & cannot_overtake & slows, fall_speed,
-                        jnp.where(urgent & lead.exists & ~blocked_lead, jnp.minimum(target, planned), planned))
+                        jnp.where(urgent & lead_exists & ~blocked_lead, jnp.minimum(target, planned), planned))
     overtakes = blocked_lead & ~cannot_overtake   # the leader is asked to keep its speed; no informFollower
     to_leader = jnp.where(overtakes, v_l, jnp.inf)
 
     # --- informFollower ----------------------------------------------------------------------------
-    fi = jnp.maximum(foll.slot, 0)
+    fi = jnp.maximum(at_q(foll.slot), 0)
     v_f, fmin_gap = take(veh.v, fi), take(veh.min_gap, fi)
     free_f = take(free, fi)
-    gap_f = x - L - take(x, fi) - fmin_gap
+    gap_f = x - L - take(veh.x, fi) - fmin_gap
     p = jnp.maximum(planned, 0.0)
     asks = blocked_foll & ~overtakes
     cut_in = (p - v_f >= HELP_OVERTAKE) & (
@@ -170,46 +211,57 @@ def merge_advice(params: SimParams, veh: VehicleState, urgent, remaining, left_s
     to_follower = jnp.where(cut_in, p - HELP_OVERTAKE,
                             jnp.where(brake_to_follow, vsafe, jnp.where(brake_eventually, neigh_new, vhelp)))
     passed = asks & ~cut_in & ~brake_to_follow & ~brake_eventually & ~slow_then
-    overtake_by_f = gap_f + (L + veh.min_gap) + L + idm.secure_gap(d, p, vhelp)
+    overtake_by_f = gap_f + (L + min_gap) + L + idm.secure_gap(d, p, vhelp)
     own = jnp.minimum(own, jnp.where(passed, jnp.maximum(vhelp - overtake_by_f / remaining, v - d.decel * dt),
                                      jnp.inf))
     # blocked by the leader only: the follower keeps a safe speed behind the merger
-    keep_behind = urgent & ~overtakes & foll.exists & ~blocked_foll & blocked_lead
+    keep_behind = urgent & ~overtakes & foll_exists & ~blocked_foll & blocked_lead
     safe1 = _follow(d, v_f, gap_f + dt * planned, planned, v0, fmin_gap, dt, free_f)
     safe = _follow(d, v_f, gap_f + dt * (planned - safe1), planned, v0, fmin_gap, dt, free_f)
     to_follower = jnp.where(asks, to_follower, jnp.where(keep_behind, safe, jnp.inf))
 
-    # --- collect: each slot keeps the lowest advice it can follow (>= its vMin) --------------------------
+    # --- collect: each slot keeps the lowest advice it can follow (>= its vMin), one scatter -----------
     def usable(adv, slot_min):
         return jnp.where(adv >= slot_min - 1e-6, adv, jnp.inf)
 
-    advice = usable(own, vmin)
-    advice = scatter_min(advice, jnp.where(overtakes, li, n), usable(to_leader, take(vmin, li)))
-    advice = scatter_min(advice, jnp.where(asks | keep_behind, fi, n), usable(to_follower, take(vmin, fi)))
-    blocking = scatter_min(jnp.ones((n,), jnp.int32), jnp.where(asks, fi, n), jnp.zeros((n,), jnp.int32)) == 0
-    return MergeAdvice(advice=advice, blocking_follower=blocking)
+    dest = jnp.concatenate([jnp.where(urgent, q, n), jnp.where(overtakes, li, n), jnp.where(asks | keep_behind, fi, n)])
+    values = jnp.concatenate([usable(own, vmin), usable(to_leader, min_next_speed(d, v_l, dt)),
+                              usable(to_follower, min_next_speed(d, v_f, dt))])
+    blocking = scatter_min(jnp.ones((n,), jnp.int32), jnp.where(asks, fi, n), jnp.zeros(q.shape, jnp.int32)) == 0
+    return MergeAdvice(dest=dest, value=values, blocking_follower=blocking)
 
 
-def slow_down_for_blocked(params: SimParams, veh: VehicleState, blocked, right_lead: Neighbour, v0, free):
+def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, blocked, right_lead: Neighbour, v0,
+                          free) -> tuple:
     """LC2013 ``slowDownForBlocked``: a slow lane-1 vehicle on the merging zone follows the blocked merger
     just ahead of it on the acceleration lane, and the most downstream blocked one, as if they were in its
     lane (``POSITION_EPS`` closer), while it is slower than ``decel`` (in m/s, as SUMO compares them).
 
-    ``blocked``: mergers that want to change and are blocked this step; ``right_lead``: each slot's nearest
-    vehicle ahead on the lane to its right. Returns the advised speeds (inf: none)."""
+    ``q`` (K,): the slots that may be such a vehicle where ``q_valid`` (every lane-1 vehicle from the merging
+    point to the dead end must be among them: ``lane_from``); ``blocked`` (N,): mergers that want to change
+    and are blocked this step; ``right_lead`` (N,): each slot's nearest vehicle ahead on the lane to its
+    right. Returns ``(dest, value)`` (K,) for ``collect`` (inf: no advice)."""
     d, road = params.driver, params.road
     dt = params.sim.step_length
-    x, v = veh.x, veh.v
-    slow = veh.active & (veh.lane == 1) & (x > road.merge_start) & (v < d.decel)
-    first = jnp.argmax(jnp.where(blocked, x, -jnp.inf))
-    candidates = ((take(blocked, jnp.maximum(right_lead.slot, 0)) & right_lead.exists, jnp.maximum(right_lead.slot, 0)),
-                  (jnp.any(blocked) & (x[first] > x), jnp.broadcast_to(first, x.shape)))
-    advice = jnp.full(x.shape, jnp.inf)
+    n = veh.x.shape[-1]
+    x, v, min_gap, free = take(veh.x, q), take(veh.v, q), take(veh.min_gap, q), take(free, q)
+    slow = q_valid & take(veh.active, q) & (take(veh.lane, q) == 1) & (x > road.merge_start) & (v < d.decel)
+    first = jnp.argmax(jnp.where(blocked, veh.x, -jnp.inf))
+    rl, rl_exists = jnp.maximum(take(right_lead.slot, q), 0), take(right_lead.exists, q)
+    candidates = ((take(blocked, rl) & rl_exists, rl), (jnp.any(blocked) & (veh.x[first] > x), jnp.broadcast_to(first, q.shape)))
+    advice = jnp.full(q.shape, jnp.inf)
     for ok, b in candidates:
-        gap = take(x, b) - d.length - x - veh.min_gap
-        v_sd = _follow(d, v, gap - POSITION_EPS, take(v, b), v0, veh.min_gap, dt, free)
+        gap = take(veh.x, b) - d.length - x - min_gap
+        v_sd = _follow(d, v, gap - POSITION_EPS, take(veh.v, b), v0, min_gap, dt, free)
         advice = jnp.where(slow & ok & (gap > POSITION_EPS), jnp.minimum(advice, v_sd), advice)
-    return jnp.where(advice >= min_next_speed(d, v, dt) - 1e-6, advice, jnp.inf)
+    return jnp.where(q_valid, q, n), jnp.where(advice >= min_next_speed(d, v, dt) - 1e-6, advice, jnp.inf)
+
+
+def collect(n: int, *pieces) -> jax.Array:
+    """(N,) the lowest advice per slot (inf: none) from ``(dest, value)`` pairs, in one scatter."""
+    dest = jnp.concatenate([p[0] for p in pieces])
+    value = jnp.concatenate([p[1] for p in pieces])
+    return scatter_min(jnp.full((n,), jnp.inf, value.dtype), dest, value)
 
 
 def patch_speed(d: DriverParams, v_next, advice):

@@ -7,7 +7,11 @@ leader found by one packed-key sort and no lane changes, insertion or metrics. T
 full/reference is what to compare across machines and days. ``--profile`` times each stage of the
 step separately (sort, movement planning, collision check, lane changes, insertion, metrics).
 
-    python benchmarks/sim_throughput.py [--envs 1 64 1024 4096] [--steps 500] [--json] [--profile]
+    python benchmarks/sim_throughput.py [--envs 1 64 1024 4096] [--steps 500] [--json] [--profile] [--clock process]
+
+``--clock process`` times with this process's CPU clock (all its threads) instead of wall time: steadier
+where other jobs share the cores, though separate runs still differ by about 10 % under a load of 8 to 10
+(BENCHMARKS.md 2026-12-16); ``benchmarks/step_versions.py`` compares versions within one process.
 """
 from __future__ import annotations
 

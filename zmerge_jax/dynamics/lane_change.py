@@ -92,7 +92,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
 
     ``accel_slots`` (static): at least the number of vehicles the acceleration lane holds at once
     (``strategic.accel_lane_capacity``); the strategic advice is computed for that many of lane 0's most
-    downstream vehicles and one more of lane 1's from the merging point on (0: for every slot)."""
+    downstream vehicles and one more of lane 1's from the merging point on, where that is at most
+    ``strategic.CANDIDATE_SHARE`` of the slots (else, and with 0, for every slot)."""
     d, road = params.driver, params.road
     dt = params.sim.step_length
     num_lanes = layout.num_lanes
@@ -116,7 +117,7 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     urgent, remaining, left_space = strategic.urgency(params, veh, lookahead, strategic_left & hv)
     lead_ok_l, foll_ok_l = gap_tests(params, veh, l_lead, l_foll, model)
     n = veh.x.shape[-1]
-    if 0 < accel_slots < n:  # static: the acceleration lane's vehicles, and lane 1's beside it (one more)
+    if 0 < accel_slots <= strategic.CANDIDATE_SHARE * n:  # static: the acceleration lane's, and lane 1's beside it
         q, q_valid = strategic.downstream_of_lane(layout, sorted_keys, 0, accel_slots)
         q1, q1_valid = strategic.lane_from(layout, sorted_keys, 1, road.merge_start, min(accel_slots + 1, n))
     else:

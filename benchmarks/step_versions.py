@@ -1,0 +1,70 @@
+"""The vmapped step of several checkouts, timed interleaved in ONE process (steadier than separate runs on a
+shared machine): for each checkout and slot count, one ``Simulator.step`` over ``--envs`` default-demand roads
+(HV, PR 0, warmed up ``--warmup`` steps), best of ``--repeat`` on this process's CPU clock.
+
+    git archive <commit> | tar -x -C /tmp/ref       # each other version in a folder of its own
+    python benchmarks/step_versions.py --roots /tmp/ref . [--slots 32 128] [--envs 256]
+
+A smaller slot count steps the roads' first slots as a view (``Simulator.view_of``), as ``step_envs`` does
+for the emptier roads of a batch.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+
+def load(root: str):
+    """(Simulator, params, ChunkedRollout) of the checkout at ``root`` (its own ``zmerge_jax`` modules)."""
+    for m in [m for m in sys.modules if m == "zmerge_jax" or m.startswith("zmerge_jax.")]:
+        del sys.modules[m]
+    sys.path.insert(0, root)
+    try:
+        from zmerge_jax.config import load_config
+        from zmerge_jax.rollout import ChunkedRollout
+        from zmerge_jax.simulator import Simulator
+    finally:
+        sys.path.remove(root)
+    sim, params = Simulator.from_config(load_config(str(Path(root) / "configs" / "default.yaml"),
+                                                    ["traffic.penetration_rate=0.0"]))
+    return sim, params, ChunkedRollout
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--roots", nargs="+", required=True, help="checkouts to compare (folders)")
+    parser.add_argument("--slots", type=int, nargs="+", default=[32, 128])
+    parser.add_argument("--envs", type=int, default=256)
+    parser.add_argument("--warmup", type=int, default=300)
+    parser.add_argument("--repeat", type=int, default=20)
+    args = parser.parse_args(argv)
+    keys = jax.random.split(jax.random.PRNGKey(3), args.envs)
+    fns = {}
+    for root in args.roots:
+        root = str(Path(root).resolve())
+        sim, params, chunked = load(root)
+        warm = chunked(sim, params, args.envs, args.warmup)
+        states = warm.run_chunk(warm.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))[0]
+        for n in args.slots:
+            view = sim if n == sim.num_slots else sim.view_of(n)
+            st = states if n == sim.num_slots else jax.tree_util.tree_map(
+                lambda a: a[:, :n] if a.ndim == 2 and a.shape[1] == sim.num_slots else a, states)
+            f = jax.jit(jax.vmap(lambda k, s, view=view, p=params: view.step(k, s, p)[0]))
+            jax.block_until_ready(f(keys, st))
+            fns[(root, n)] = (f, st)
+    best = {k: float("inf") for k in fns}
+    for _ in range(args.repeat):
+        for k, (f, st) in fns.items():
+            t0 = time.process_time()
+            jax.block_until_ready(f(keys, st))
+            best[k] = min(best[k], time.process_time() - t0)
+    for (root, n), t in best.items():
+        print(f"{root}: {n:4d} slots {t / args.envs * 1e6:7.2f} us per env-step (CPU clock, best of {args.repeat})")
+
+
+if __name__ == "__main__":
+    main()

@@ -59,7 +59,7 @@ CUT_IN_LEFT_SPEED_THRESHOLD = 27.0  # m/s
 MAX_ONRAMP_LENGTH = 200.0           # m, a longer acceleration lane is not treated as an on-ramp
 POSITION_EPS = 0.1                  # m, SUMO's POSITION_EPS
 # The advice is computed on the acceleration lane's candidates only where they are at most this share of the
-# slots: the gathers cost more than they save on a 32- or 48-slot view (measured, BENCHMARKS.md 2026-12-16)
+# slots: on a 32-slot view the gathers cost more than they save (one run, BENCHMARKS.md 2026-12-16)
 CANDIDATE_SHARE = 0.25
 
 

@@ -152,7 +152,7 @@ def test_controlled_vehicles_follow_the_hook(small, quiet_params):
 def test_advice_on_the_acceleration_lanes_candidates_equals_advice_on_every_slot(full):
     """The strategic advice computed on the acceleration lane's (and lane 1's merging-zone) candidates only
     (``Simulator.accel_slots``) gives every slot the same lane change, advice and blocking-follower request as
-    the same model computed on all 128 slots, on states of a congested merge (the acceleration lane full)."""
+    the same model computed on all 128 slots, over 1,500 steps of a crowded merge (1.25x mainline, 2x ramp demand)."""
     import dataclasses
 
     from zmerge_jax.dynamics import strategic
@@ -168,8 +168,7 @@ def test_advice_on_the_acceleration_lanes_candidates_equals_advice_on_every_slot
 
     def body(state, key):
         new, _ = sim.step(key, state, params)
-        # the lane-change phase's input of the next step: the moved, collision-free state is what lane_changes
-        # sees; here its own keys of the post-step state stand in (sorted, the same invariants)
+        # lane_changes on each post-step state and its sorted keys (no overlaps: the invariants of the phase)
         veh, keys = new.vehicles, new.sorted_keys
         a = lane_changes(params, sim.layout, veh, keys, control, sim.driver_model, sim.accel_slots)
         b = lane_changes(params, everyone.layout, veh, keys, control, everyone.driver_model, everyone.accel_slots)

@@ -42,7 +42,8 @@ def tiers_for(sim: Simulator, num_envs: int) -> tuple[int, ...]:
 def view_of(sim: Simulator, view_slots: int) -> Simulator:
     """The simulator of a compacted view of ``view_slots`` slots, with ``sim``'s key layout."""
     return Simulator(num_slots=view_slots, num_lanes=sim.num_lanes, key_slots=sim.key_slots or sim.num_slots,
-                     driver_model=sim.driver_model, depart_speed=sim.depart_speed)
+                     driver_model=sim.driver_model, depart_speed=sim.depart_speed,
+                     accel_slots=sim.accel_slots)
 
 
 def step_sims(sim: Simulator, keys: jax.Array, states: SimState, params: SimParams,

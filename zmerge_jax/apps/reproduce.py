@@ -1,7 +1,7 @@
 """``zmerge reproduce``: the paper's evaluation in one command, every method x every PR scored in SUMO.
 
     zmerge reproduce --out results/reproduce [--methods zmerge,baseline1,baseline2,baseline3]
-        [--prs 0.05,0.1,0.2,0.4,0.6] [--train-seeds 3] [--sumo-seeds 3] [--first-sumo-seed 5001]
+        [--prs 0.05,0.1,0.2,0.4,0.6] [--train-seeds 2] [--sumo-seeds 3] [--first-sumo-seed 5001]
         [--duration 600] [--train-config configs/fast.yaml] [--backend local|ray] [--workers N] [--quick]
 
 1. *Train* every method x training seed in the fast simulator (``zmerge_jax.training.loop.run_training``;
@@ -89,12 +89,16 @@ TABLES = [
     ("Comfort (share of vehicle-steps above the thresholds, mean |jerk|)",
      [("share_above_comfort_pct", "|a|>1.47 (%)", "{:.1f}"), ("share_above_acceptable_pct", "|a|>2.12 (%)", "{:.1f}"),
       ("mean_abs_jerk_mps3", "|jerk| (m/s^3)", "{:.2f}")]),
+    ("AV comfort past the warm-up zone (share of AV-steps above the thresholds, mean |jerk|; docs/metrics.md)",
+     [("av_past_warmup_share_above_comfort_pct", "AV |a|>1.47 (%)", "{:.1f}"),
+      ("av_past_warmup_share_above_acceptable_pct", "AV |a|>2.12 (%)", "{:.1f}"),
+      ("av_past_warmup_mean_abs_jerk_mps3", "AV |jerk| (m/s^3)", "{:.2f}")]),
     ("Decision latency (policy forward pass for all agents of a step) and closed-loop step, ms",
      [("decision_ms_p50", "decision p50", "{:.2f}"), ("decision_ms_p90", "decision p90", "{:.2f}"),
       ("step_ms_p50", "step p50", "{:.2f}"), ("step_ms_p90", "step p90", "{:.2f}")]),
 ]
 
-DEFAULTS = dict(methods=",".join(METHODS), prs="0.05,0.1,0.2,0.4,0.6", train_seeds=3, sumo_seeds=3, duration=600.0,
+DEFAULTS = dict(methods=",".join(METHODS), prs="0.05,0.1,0.2,0.4,0.6", train_seeds=2, sumo_seeds=3, duration=600.0,
                 train_config="configs/fast.yaml", train_steps=None, train_minutes=None, train_pr="range")
 QUICK = dict(methods=",".join(METHODS), prs="0.2,0.6", train_seeds=1, sumo_seeds=1, duration=60.0,
              train_config="configs/smoke.yaml", train_steps=600, train_minutes=None, train_pr="range")

@@ -39,6 +39,8 @@ STOP_TOLERANCE = 10.0          # points
 TV_TOLERANCE = 0.2
 SPEED_TOLERANCE = 1.0          # m/s, or one SUMO seed std
 OUTFLOW_TOLERANCE = 0.05       # relative
+FLOWING_SPEED = 15.0           # m/s: a 300 s run at least this fast on average kept flowing (docs/sim2sim.md 6.4)
+PER_ROAD = ("ramp_success_rate_pct", "average_speed_mps", "merge_x_mean_m", "lane_changes_per_veh", "outflow_veh_per_h")
 METRICS = ("ramp_success_rate_pct", "stop_share_pct", "average_speed_mps", "outflow_veh_per_h",
            "queue_accel_lane_mean", "queue_premerge_mean", "queue_ramp_mean", "merge_x_mean_m",
            "lane_changes_per_veh")
@@ -115,14 +117,56 @@ def fast_grid(cfg: Config, envs: int, seed: int, grid=None) -> dict:
     groups = [params.replace(traffic=t.replace(mainline_flow=t.mainline_flow * m, ramp_flow=t.ramp_flow * r))
               for m, r in grid]
     steps = int(round(DURATION / base.sim.step_length))
-    series = jax.device_get(simulate(sim, stack(groups), jax.random.PRNGKey(seed), envs, steps))
+    series = jax.device_get(simulate(sim, stack(groups), jax.random.PRNGKey(seed), envs, steps, per_road=True))
+    dt = base.sim.step_length
     out = {}
     for g, cell in enumerate(grid):
-        s = traffic_summary({k: v[g] for k, v in series.items()}, envs, steps, base.sim.step_length)
+        roads = {k: np.asarray(v[g], np.float64) for k, v in series.items()}  # (E, T...)
+        s = traffic_summary({k: v.sum(axis=0) for k, v in roads.items()}, envs, steps, dt)
         s["stop_share_pct"] = stop_share(s)
-        s["merge_counts"] = np.asarray(series["merge_bins"][g], np.float64).sum(axis=0).tolist()
+        s["merge_counts"] = roads["merge_bins"].sum(axis=(0, 1)).tolist()
+        per = [traffic_summary({k: v[e] for k, v in roads.items()}, 1, steps, dt) for e in range(envs)]
+        s["per_road"] = {k: [p[k] for p in per] for k in PER_ROAD}
         out[cell_name(cell)] = s
     return out
+
+
+def regimes(sumo: dict, fast: dict) -> list:
+    """Per cell: SUMO's seeds and the fast model's roads (each a 300 s run) split by mean speed at
+    ``FLOWING_SPEED``: the share that keeps flowing, and the ramp success and mean merge x of each part."""
+    def split(speed, success, merge_x):
+        speed, success, merge_x = (np.asarray(a, np.float64) for a in (speed, success, merge_x))
+        flowing = speed >= FLOWING_SPEED
+        part = lambda a, m: float(np.nanmean(a[m])) if m.any() else math.nan  # noqa: E731
+        return dict(n=int(speed.size), flowing_share=float(flowing.mean()), success_flowing=part(success, flowing),
+                    success_broken=part(success, ~flowing), merge_x_flowing=part(merge_x, flowing),
+                    merge_x_broken=part(merge_x, ~flowing))
+    rows = []
+    for name, s in sumo.items():
+        seeds = s["per_seed"]
+        road = fast[name].get("per_road")
+        row = dict(cell=name, sumo=split([p["average_speed_mps"] for p in seeds], [p["ramp_success_rate_pct"] for p in seeds],
+                                         [p["merge_x_mean_m"] for p in seeds]))
+        if road is not None:
+            row["fast"] = split(road["average_speed_mps"], road["ramp_success_rate_pct"], road["merge_x_mean_m"])
+        rows.append(row)
+    return rows
+
+
+def regimes_markdown(rows: list) -> str:
+    head = ("| cell | SUMO seeds flowing | fast roads flowing | success flowing / broken, SUMO | fast "
+            "| merge x flowing / broken, SUMO, m | fast |")
+    lines = [head, "|---|---:|---:|---|---|---|---|"]
+    f1 = lambda a, b: f"{a:.1f} / {b:.1f}"  # noqa: E731
+    for r in rows:
+        s, f = r["sumo"], r.get("fast")
+        if f is None:
+            continue
+        lines.append(f"| {r['cell']} | {s['flowing_share'] * s['n']:.0f} of {s['n']} | {f['flowing_share'] * f['n']:.0f} "
+                     f"of {f['n']} | {f1(s['success_flowing'], s['success_broken'])} | "
+                     f"{f1(f['success_flowing'], f['success_broken'])} | {f1(s['merge_x_flowing'], s['merge_x_broken'])} | "
+                     f"{f1(f['merge_x_flowing'], f['merge_x_broken'])} |")
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -198,7 +242,8 @@ def plot(rows: list, sumo: dict, fast: dict, path: Path, before: dict | None = N
     import matplotlib.pyplot as plt
 
     names = [r["cell"] for r in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    per_road = all("per_road" in fast[n] for n in names)
+    fig, axes = plt.subplots(1, 3 if per_road else 2, figsize=(19 if per_road else 13, 4.5))
     x = np.arange(len(names))
     ax = axes[0]
     ax.errorbar(x, [r["ramp_success_rate_pct"]["sumo"] for r in rows],
@@ -218,6 +263,20 @@ def plot(rows: list, sumo: dict, fast: dict, path: Path, before: dict | None = N
     ax.set_xlabel("merge position x, m (10 m bins)")
     ax.set_ylabel("share of merges, all cells")
     ax.legend()
+    if per_road:  # each 300 s run: SUMO seeds and fast roads of the cells at mainline >= 1x
+        ax = axes[2]
+        heavy = [n for n in names if float(n.split("_")[1]) >= 1.0]
+        for i, n in enumerate(heavy):
+            color = f"C{i}"
+            ax.plot([p["average_speed_mps"] for p in sumo[n]["per_seed"]],
+                    [p["ramp_success_rate_pct"] for p in sumo[n]["per_seed"]], "o", color=color, mfc="none", ms=8,
+                    label=f"{n}: SUMO seeds (o), fast roads (.)")
+            ax.plot(fast[n]["per_road"]["average_speed_mps"], fast[n]["per_road"]["ramp_success_rate_pct"], ".",
+                    color=color)
+        ax.axvline(FLOWING_SPEED, color="k", lw=0.5)
+        ax.set_xlabel("mean speed of the run, m/s")
+        ax.set_ylabel("ramp success of the run, %")
+        ax.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -267,16 +326,20 @@ def main(argv=None) -> int:
     rows = compare(sumo, fast)
     before_fast = json.loads(Path(args.before).read_text()) if args.before else None
     before_rows = compare(sumo, before_fast) if before_fast else None
+    split = regimes(sumo, fast)
     (out / "grid.json").write_text(json.dumps(dict(seeds=seeds, envs=args.envs, fast_seed=args.fast_seed, rows=rows,
-                                                   before=before_rows), indent=2, default=float))
+                                                   before=before_rows, regimes=split), indent=2,
+                                              default=float))
     table = markdown(rows, before_rows)
     print(f"SUMO seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}), fast {args.envs} roads per cell (seed {args.fast_seed})")
     print(table)
     if before_rows:
         print("before: " + summary_line(before_rows))
     print("now:    " + summary_line(rows))
+    print(f"runs flowing (mean speed >= {FLOWING_SPEED:g} m/s):")
+    print(regimes_markdown(split))
     if args.markdown:
-        Path(args.markdown).write_text(table)
+        Path(args.markdown).write_text(table + "\n" + regimes_markdown(split))
     if args.figure:
         plot(rows, sumo, fast, Path(args.figure), before_fast)
     return 0

@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.types import VehicleControl
@@ -107,18 +108,49 @@ def test_no_lane_change_onto_the_acceleration_lane_from_the_mainline(small, quie
         assert not on_lane0.any()
 
 
-def test_speed_gain_left_and_keep_right(small, quiet_params):
+def test_speed_gain_left_only_where_the_left_lane_lasts_20_seconds(small, quiet_params):
     sim, _, _ = small
-    # Behind a slow car with a free left lane: changes left within a few seconds.
-    state = sim.state_from_arrays(quiet_params, [20.0, 60.0], [25.0, 8.0], [1, 1])
-    _, history = run(small, quiet_params, state, 40)
-    assert any(int(s.vehicles.lane[0]) == 2 for s, _ in history)
-    # Alone on the left lane: returns right after roughly keep_right_time.
+    # Behind a slow car with a free left lane: LC2013 changes for speed only where the left lane runs on for 20 s
+    # at its own speed (neighDist / v > 20, neighDist counted from the stretch's start: 320 m on the first
+    # stretch, 120 m on the merging zone): it brakes first and changes below 16 m/s (6 m/s on the merging zone).
+    n = sim.num_slots
+    for x, v, lead_x, lead_v, top in [(20.0, 25.0, 60.0, 8.0, 16.0), (205.0, 20.0, 245.0, 2.0, 6.0)]:
+        state = sim.state_from_arrays(quiet_params, [x, lead_x], [v, lead_v], [1, 1])
+        hold = VehicleControl.none(n).replace(speed=jnp.full((n,), lead_v), speed_mask=jnp.arange(n) == 1)
+        _, history = run(small, quiet_params, state, 100, hold)
+        lanes = [int(s.vehicles.lane[0]) for s, _ in history]
+        assert 2 in lanes
+        assert float(history[lanes.index(2)][0].vehicles.v[0]) <= top
+
+
+def test_keep_right_desire_is_lc2013s_legacy_acceptance(small, quiet_params):
+    sim, _, _ = small
+    d, road, dt = quiet_params.driver, quiet_params.road, float(quiet_params.sim.step_length)
+    v0 = min(float(d.max_speed), float(d.speed_factor) * float(road.speed_limit))
+    reduction = float(d.decel) * dt
+    n = np.floor(v0 / reduction)
+    brake_gap = dt * (n * v0 - reduction * n * (n + 1) / 2) + v0 * float(d.tau)  # MSCFModel::brakeGapEuler
+    # Alone on the left lane at speed: the right lane can be driven at v0 for (320 m - brake gap) / v0 = 5.5 s
+    # against an acceptance of 7 x v = 210 s, so the desire grows 40x slower than on an open road; SUMO's
+    # vehicles do not return right on this road at speed (lanechange-output, docs/sim2sim.md 6.4).
     state = sim.state_from_arrays(quiet_params, [20.0], [30.0], [2])
+    new, history = run(small, quiet_params, state, 1)
+    v = float(new.vehicles.v[0])
+    expected = dt * min(7.0 * max(1.0, v), (float(road.length) - brake_gap) / v0) / (7.0 * max(1.0, v)) / float(d.keep_right_time)
+    assert float(new.vehicles.keep_right[0]) == pytest.approx(expected, rel=1e-4)
     _, history = run(small, quiet_params, state, 100)
-    lanes = [int(s.vehicles.lane[0]) for s, _ in history]
-    first_right = lanes.index(1)
-    assert 30 <= first_right <= 80  # 5 s of a free right lane at dt = 0.1 s
+    assert all(int(s.vehicles.lane[0]) == 2 for s, _ in history)
+    # A right leader slower than v0 (and the same one ahead on the own lane, so that the right lane is as fast):
+    # the room up to it less the secure gap at v0, over the speed difference, 4 s here, binds.
+    state = sim.state_from_arrays(quiet_params, [20.0, 120.0, 120.0], [20.0, 25.0, 25.0], [2, 2, 1])
+    new, _ = run(small, quiet_params, state, 1)
+    x, v = np.asarray(new.vehicles.x, np.float64), np.asarray(new.vehicles.v, np.float64)
+    room = x[2] - float(d.length) - x[0] - float(d.min_gap)
+    secure = max(0.0, v0 * float(d.tau) + v0 * (v0 - v[2]) / (2 * np.sqrt(float(d.accel) * float(d.decel))))  # IDM
+    seconds = min(7.0 * max(1.0, v[0]), (float(road.length) - brake_gap) / v0, max(0.0, room - secure) / (v0 - v[2]))
+    assert seconds < 4.5
+    expected = dt * seconds / (7.0 * max(1.0, v[0])) / float(d.keep_right_time)
+    assert float(new.vehicles.keep_right[0]) == pytest.approx(expected, rel=1e-4)
 
 
 def test_no_overtaking_on_the_right(small, quiet_params):

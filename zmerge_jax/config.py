@@ -121,7 +121,8 @@ class DriverConfig:
     speed_gain_threshold: float = _f(0.2, 0.0, 100.0, lo_open=True, doc="accumulated relative gain that triggers a change")
     speed_gain_lookahead: float = _f(1.0, 0.0, 20.0, lo_open=True, doc="horizon of the anticipated speed per lane, s")
     keep_right_time: float = _f(5.0, 0.0, 100.0, lo_open=True, doc="seconds of a free right lane before returning right")
-    keep_right_acceptance_time: float = _f(7.0, 0.0, 100.0, lo_open=True, doc="time gap ahead on the right lane counted as free, s")
+    keep_right_acceptance_time: float = _f(7.0, 0.0, 100.0, lo_open=True, doc="LC2013's legacy keep-right acceptance: "
+                                           "the acceptance time is this x (v0 / speed limit) x max(1, v) s (SUMO's 7)")
     overtake_right: bool = _f(False, doc="allow passing slower left-lane leaders on the right")
     congested_speed: float = _f(16.6667, 0.0, 100.0, doc="below this speed (60 km/h) passing on the right is allowed (SUMO), m/s")
     sigma: float = _f(0.5, 0.0, 1.0, doc="Krauss dawdling (SUMO sigma): each step the speed drops by up to sigma x "

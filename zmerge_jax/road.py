@@ -29,3 +29,12 @@ def lanes_adjacent(road: RoadParams, lane, other, x, num_lanes: int):
 def lane_start(road: RoadParams, lane):
     """x at which vehicles are inserted on ``lane`` (back bumper there)."""
     return jnp.where(lane == 0, road.ramp_start, 0.0)
+
+
+def route_dist(road: RoadParams, x):
+    """LC2013's ``neighDist`` / ``currentDist`` on a mainline lane at front position ``x``: the length that lane
+    runs to the exit counted from the start of the stretch ``x`` lies on (SUMO's best-lanes length from the start
+    of the current edge: ``main`` [0, merge_start), ``merge`` [merge_start, accel_lane_end), ``out``, as the twin
+    builds them, sumo_validate/network.py)."""
+    start = jnp.where(x < road.merge_start, 0.0, jnp.where(x < road.accel_lane_end, road.merge_start, road.accel_lane_end))
+    return road.length - start

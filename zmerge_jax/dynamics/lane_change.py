@@ -7,10 +7,15 @@
   change is more inconvenient (relative speed loss) than ``lc_cooperative``.
 - Speed gain: a mainline vehicle accumulates the relative gain of the anticipated speed in the left
   (right) lane, ``dt * (v_target - v_own) / max(v_target, v_own)``, decaying by 0.5 per second when
-  there is none; it changes when the sum exceeds ``speed_gain_threshold / lc_speed_gain``.
-- Keep right: with a right mainline lane at least as fast, the desire grows by
-  ``dt * min(1, free_time / acceptance_time) / keep_right_time`` and it changes right at
-  ``desire * lc_keep_right >= 1``.
+  there is none; it changes when the sum exceeds ``speed_gain_threshold / lc_speed_gain`` and the target
+  lane runs on for ``SPEED_GAIN_MIN_SECONDS`` at its speed (LC2013's ``neighDist / max(0.1, v) > 20``,
+  ``neighDist`` counted from the start of the stretch it is on: ``road.route_dist``).
+- Keep right (LC2013, legacy acceptance time): with a right mainline lane at least as fast, the desire grows by
+  ``dt * full_seconds / acceptance / keep_right_time``, ``acceptance = keep_right_acceptance_time * v0 /
+  speed_limit * max(1, v)`` and ``full_seconds`` the time the right lane can be driven at v0 (its
+  ``route_dist`` less the braking distance at v0, and the room up to a slower right leader less the secure
+  gap), at most ``acceptance``; it changes right at ``desire * lc_keep_right >= 1``. On the default 320 m road
+  this almost never fires at speed, as in SUMO.
 - Safety (LC2013): blocked if the target-lane leader gap (minus own minGap) is below
   ``secure_gap(ego, leader) / lc_assertive`` or the follower gap (minus its minGap) is below
   ``secure_gap(follower, ego) / lc_assertive``. HVs never change onto lane 0.
@@ -31,8 +36,11 @@ import jax.numpy as jnp
 from zmerge_jax.dynamics import idm, krauss, strategic
 from zmerge_jax.dynamics.gather import scatter_max, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, lane_neighbours, restrict
-from zmerge_jax.road import lanes_adjacent
+from zmerge_jax.road import lanes_adjacent, route_dist
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
+
+SPEED_GAIN_MIN_SECONDS = 20.0  # MSLCM_LC2013: a speed-gain change needs the target lane for this long at the own speed
+SPEED_GAIN_MIN_SPEED = 0.1     # m/s, ... with the speed floored at this
 
 
 class LaneChangeResult(NamedTuple):
@@ -67,6 +75,12 @@ def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: N
     return lead_ok & foll_ok
 
 
+def model_secure_gap(params: SimParams, v, v_leader, model: str = "idm"):
+    """The car-following model's secure gap (``model``, static: ``driver.model``), as lane changing uses it."""
+    d = params.driver
+    return krauss.secure_gap(d, v, v_leader, params.sim.step_length) if model == "krauss" else idm.secure_gap(d, v, v_leader)
+
+
 def gap_tests(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour, model: str = "idm"):
     """(leader gap safe, follower gap safe): MSLaneChanger::checkChange at the current speeds; the secure gap is
     the car-following model's (``model``, static: ``driver.model``)."""
@@ -74,7 +88,7 @@ def gap_tests(params: SimParams, veh: VehicleState, leader: Neighbour, follower:
     dt = params.sim.step_length
 
     def secure_gap(v, v_leader):
-        return krauss.secure_gap(d, v, v_leader, dt) if model == "krauss" else idm.secure_gap(d, v, v_leader)
+        return model_secure_gap(params, v, v_leader, model)
     lead_gap = _take(veh.x, leader, 0.0) - d.length - veh.x - veh.min_gap
     lead_need = secure_gap(veh.v, _take(veh.v, leader, 0.0)) / d.lc_assertive
     foll_x = _take(veh.x, follower, 0.0)
@@ -141,16 +155,26 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     sg_right = jnp.where(gain_right > idm.NUMERICAL_EPS, veh.speed_gain_right + dt * gain_right,
                          veh.speed_gain_right * decay)
     threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
-    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0)
-    speed_right = (sg_right > threshold) & (d.lc_speed_gain > 0)
+    # LC2013 changes for speed only where the target lane runs on for SPEED_GAIN_MIN_SECONDS at the own speed
+    route = route_dist(road, x)
+    lasts = route / jnp.maximum(SPEED_GAIN_MIN_SPEED, veh.v) > SPEED_GAIN_MIN_SECONDS
+    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts
+    speed_right = (sg_right > threshold) & (d.lc_speed_gain > 0) & lasts
 
-    r_gap = jnp.where(r_lead.exists, _take(x, r_lead, 0.0) - d.length - x, idm.FREE_ROAD_GAP)
-    free_time = r_gap / jnp.maximum(veh.v, idm.NUMERICAL_EPS)
+    # keep right, LC2013's legacy acceptance time (lcKeepRightAcceptanceTime -1): the seconds the right lane can be
+    # driven at full speed (its length to the exit less the braking distance, and the room up to a slower leader)
+    # over ``keep_right_acceptance_time x v0 / speed_limit x max(1, v)``
+    acceptance = d.keep_right_acceptance_time * v0 / road.speed_limit * jnp.maximum(1.0, veh.v)
+    full_gap = jnp.maximum(0.0, route - strategic.brake_gap(d, v0, dt))
+    full_seconds = jnp.minimum(acceptance, full_gap / v0)
+    r_v = _take(veh.v, r_lead, 0.0)
+    slow_right = r_lead.exists & (r_v < v0)
+    r_gap = _take(x, r_lead, 0.0) - d.length - x - veh.min_gap
+    lead_gap = jnp.maximum(0.0, jnp.minimum(full_gap, r_gap - model_secure_gap(params, v0, r_v, model)))
+    full_seconds = jnp.where(slow_right, jnp.minimum(full_seconds, lead_gap / jnp.maximum(v0 - r_v, idm.NUMERICAL_EPS)),
+                             full_seconds)
     right_acceptable = mainline & hv_right_ok & (v_right >= v_own)
-    keep_right = jnp.where(
-        right_acceptable,
-        veh.keep_right + dt * jnp.minimum(1.0, free_time / d.keep_right_acceptance_time) / d.keep_right_time,
-        0.0)
+    keep_right = jnp.where(right_acceptable, veh.keep_right + dt * full_seconds / acceptance / d.keep_right_time, 0.0)
     keep_right_go = keep_right * d.lc_keep_right >= 1.0
 
     # cooperative: asked to make room by an urgent merger (LC2013 amBlockingFollower), unless inconvenient

@@ -5,7 +5,7 @@ shared machine): for each checkout and slot count, one ``Simulator.step`` over `
     git archive <commit> | tar -x -C /tmp/ref       # each other version in a folder of its own
     python benchmarks/step_versions.py --roots /tmp/ref . [--slots 32 128] [--envs 256]
 
-A smaller slot count steps the roads' first slots as a view (``Simulator.view_of``), as ``step_envs`` does
+A smaller slot count steps the roads' first slots as a view (``batching.view_of``), as ``step_envs`` does
 for the emptier roads of a batch.
 """
 from __future__ import annotations
@@ -19,7 +19,8 @@ import jax
 
 
 def load(root: str):
-    """(Simulator, params, ChunkedRollout) of the checkout at ``root`` (its own ``zmerge_jax`` modules)."""
+    """(Simulator, params, ChunkedRollout, view_of) of the checkout at ``root`` (its own ``zmerge_jax`` modules);
+    ``view_of(sim, n)`` is ``batching.view_of`` where the checkout has it (issue 16), else ``Simulator.view_of``."""
     for m in [m for m in sys.modules if m == "zmerge_jax" or m.startswith("zmerge_jax.")]:
         del sys.modules[m]
     sys.path.insert(0, root)
@@ -27,11 +28,17 @@ def load(root: str):
         from zmerge_jax.config import load_config
         from zmerge_jax.rollout import ChunkedRollout
         from zmerge_jax.simulator import Simulator
+        import zmerge_jax
+        assert Path(zmerge_jax.__file__).resolve().is_relative_to(root), f"{zmerge_jax.__file__} is not under {root}"
+        if (Path(root) / "zmerge_jax" / "batching.py").is_file():
+            from zmerge_jax.batching import view_of
+        else:
+            view_of = Simulator.view_of
     finally:
         sys.path.remove(root)
     sim, params = Simulator.from_config(load_config(str(Path(root) / "configs" / "default.yaml"),
                                                     ["traffic.penetration_rate=0.0"]))
-    return sim, params, ChunkedRollout
+    return sim, params, ChunkedRollout, view_of
 
 
 def main(argv=None):
@@ -46,11 +53,11 @@ def main(argv=None):
     fns = {}
     for root in args.roots:
         root = str(Path(root).resolve())
-        sim, params, chunked = load(root)
+        sim, params, chunked, view_of = load(root)
         warm = chunked(sim, params, args.envs, args.warmup)
         states = warm.run_chunk(warm.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))[0]
         for n in args.slots:
-            view = sim if n == sim.num_slots else sim.view_of(n)
+            view = sim if n == sim.num_slots else view_of(sim, n)
             st = states if n == sim.num_slots else jax.tree_util.tree_map(
                 lambda a: a[:, :n] if a.ndim == 2 and a.shape[1] == sim.num_slots else a, states)
             f = jax.jit(jax.vmap(lambda k, s, view=view, p=params: view.step(k, s, p)[0]))

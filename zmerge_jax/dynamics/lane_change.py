@@ -85,16 +85,12 @@ def gap_tests(params: SimParams, veh: VehicleState, leader: Neighbour, follower:
     """(leader gap safe, follower gap safe): MSLaneChanger::checkChange at the current speeds; the secure gap is
     the car-following model's (``model``, static: ``driver.model``)."""
     d = params.driver
-    dt = params.sim.step_length
-
-    def secure_gap(v, v_leader):
-        return model_secure_gap(params, v, v_leader, model)
     lead_gap = _take(veh.x, leader, 0.0) - d.length - veh.x - veh.min_gap
-    lead_need = secure_gap(veh.v, _take(veh.v, leader, 0.0)) / d.lc_assertive
+    lead_need = model_secure_gap(params, veh.v, _take(veh.v, leader, 0.0), model) / d.lc_assertive
     foll_x = _take(veh.x, follower, 0.0)
     foll_v = _take(veh.v, follower, 0.0)
     foll_gap = veh.x - d.length - foll_x - _take(veh.min_gap, follower, 0.0)
-    foll_need = secure_gap(foll_v, veh.v) / d.lc_assertive
+    foll_need = model_secure_gap(params, foll_v, veh.v, model) / d.lc_assertive
     lead_ok = ~leader.exists | ((lead_gap >= lead_need) & (lead_gap >= 0.0))
     foll_ok = ~follower.exists | ((foll_gap >= foll_need) & (foll_gap >= 0.0))
     return lead_ok, foll_ok

@@ -40,7 +40,8 @@ TV_TOLERANCE = 0.2
 SPEED_TOLERANCE = 1.0          # m/s, or one SUMO seed std
 OUTFLOW_TOLERANCE = 0.05       # relative
 FLOWING_SPEED = 15.0           # m/s: a 300 s run at least this fast on average kept flowing (docs/sim2sim.md 6.4)
-PER_ROAD = ("ramp_success_rate_pct", "average_speed_mps", "merge_x_mean_m", "lane_changes_per_veh", "outflow_veh_per_h")
+PER_ROAD = ("ramp_success_rate_pct", "average_speed_mps", "merge_x_mean_m", "lane_changes_per_veh", "outflow_veh_per_h",
+            "merges", "merge_share")
 METRICS = ("ramp_success_rate_pct", "stop_share_pct", "average_speed_mps", "outflow_veh_per_h",
            "queue_accel_lane_mean", "queue_premerge_mean", "queue_ramp_mean", "merge_x_mean_m",
            "lane_changes_per_veh")

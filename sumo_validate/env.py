@@ -44,6 +44,7 @@ process; one ``SumoMergeEnv`` at a time in a process.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,10 +65,9 @@ SUMO_DEFAULT_SPEED_MODE = 31         # all speed checks on (docs/sumo_reference.
 SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default laneChangeMode
 RELEASE_SPEED = -1.0                 # setSpeed(-1): the car-following model drives again
 COUNTER_NAMES = tuple(f.name for f in dataclasses.fields(Counters))
-FLOAT_FIELDS = ("x", "v", "accel", "min_gap")            # slot arrays, packed per dtype for the transfer
-INT_FIELDS = ("lane", "vehicle_id", "lane_changes", "depart_step")
-BOOL_FIELDS = ("active", "is_av", "from_ramp", "stopped")
-EVENT_FLAGS = ("exited", "collided", "merged", "merge_success", "inserted")
+FLOAT_FIELDS = ("x", "v", "accel", "min_gap")  # what the host reads or sets per slot, packed per dtype for the transfer
+BOOL_FIELDS = ("active", "is_av", "from_ramp")
+EVENT_FLAGS = ("inserted", "exited", "collided")  # the events SUMO reports; the others follow in the program
 
 
 class TwinError(RuntimeError):
@@ -105,6 +105,12 @@ class Packing:
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
 
+class Decision(NamedTuple):
+    """A policy's action with its profiling and decoding on the same state (``SumoMergeEnv.decider``)."""
+    action: HybridAction
+    control: tuple  # ``SumoMergeEnv._act_step``'s packed outputs
+
+
 def flow_of(vehicle_id: str) -> str:
     """SUMO names flow vehicles ``<flow id>.<n>``."""
     return vehicle_id.rsplit(".", 1)[0]
@@ -138,7 +144,7 @@ class SumoMergeEnv:
         self._state: EnvState | None = None   # the same unpacked, once asked for
 
     # ----------------------------------------------------------------------------------------------
-    def _build_state(self, params: SimParams, arrays: dict, backlog, step, next_id, counters: dict) -> SimState:
+    def _build_state(self, params: SimParams, arrays: dict, backlog, step, next_id, counters: Counters) -> SimState:
         """A SimState holding ``arrays`` (N,) slot by slot, inactive where ``arrays['active']`` is False."""
         base = self.sim.state_from_arrays(params, arrays["x"], arrays["v"], arrays["lane"], is_av=arrays["is_av"],
                                           from_ramp=arrays["from_ramp"], min_gap=arrays["min_gap"],
@@ -148,8 +154,38 @@ class SumoMergeEnv:
                                     stopped=arrays["stopped"], lane_changes=arrays["lane_changes"],
                                     depart_step=arrays["depart_step"])
         return base.replace(vehicles=veh, sorted_keys=sort_keys(self.sim.layout, active, veh.lane, veh.x),
-                            backlog=backlog, step=step, next_id=next_id,
-                            counters=Counters(**{k: jnp.asarray(v, jnp.int32) for k, v in counters.items()}))
+                            backlog=backlog, step=step, next_id=next_id, counters=counters)
+
+    def _snapshot(self, params: SimParams, prev: SimState, read: dict, arrivals, departed):
+        """The ``SimState`` after SUMO's step and its ``StepEvents``, from what was read (``read``: the slot arrays
+        ``FLOAT_FIELDS``, ``BOOL_FIELDS``, ``EVENT_FLAGS`` and ``lane``; ``arrivals`` and ``departed`` (L,) per
+        entry lane) and the snapshot before (``prev``), with ``Simulator.step``'s accounting
+        (``zmerge_jax.accounting``, ``Counters.add``; module docstring, step 3): lane changes and stops of the
+        vehicles that stayed; a slot filled in this step
+        starts from zero, with the next vehicle ids in slot order; the backlog = loaded in, departed out."""
+        pv, inserted, collided = prev.vehicles, read["inserted"], read["collided"]
+        lane, x, v = read["lane"], read["x"], read["v"]
+        stayed = read["active"] & ~inserted
+        lane_change = jnp.where(stayed, jnp.clip(lane - pv.lane, -1, 1), 0).astype(jnp.int32)
+        # movement comes before lane changes, so "on the acceleration lane after moving" is the lane before the
+        # step; SUMO removes colliding vehicles at once
+        stopped, newly_stopped = stops(params.road.merge_start, params.metrics.stop_speed, stayed, pv.lane, x, v,
+                                       jnp.where(inserted, False, pv.stopped))
+        merged, merge_success, ramp_failed = ramp_events(read["from_ramp"], pv.lane, lane, stayed, stopped,
+                                                         newly_stopped, collided, jnp.zeros_like(collided))
+        new_ids = prev.next_id + jnp.cumsum(inserted, dtype=jnp.int32) - 1  # departures take ids in slot order
+        arrays = dict(read, stopped=stopped,
+                      vehicle_id=jnp.where(inserted, new_ids, pv.vehicle_id),
+                      lane_changes=jnp.where(inserted, 0, pv.lane_changes) + (lane_change != 0),
+                      depart_step=jnp.where(inserted, prev.step, pv.depart_step))
+        counters = prev.counters.add(inserted=inserted, exited=read["exited"], collided=collided, is_av=read["is_av"],
+                                     from_ramp=read["from_ramp"], merged=merged, merge_success=merge_success,
+                                     ramp_failed=ramp_failed, lane_change=lane_change)
+        new_sim = self._build_state(params, arrays, prev.backlog + arrivals - departed, prev.step + 1,
+                                    prev.next_id + jnp.sum(inserted, dtype=jnp.int32), counters)
+        events = StepEvents(exited=read["exited"], collided=collided, merged=merged, merge_success=merge_success,
+                            lane_change=lane_change, inserted=inserted, arrivals=arrivals)
+        return new_sim, events
 
     def _act_step(self, params: SimParams, packed: tuple, action: HybridAction):
         """``MergeEnv.act`` packed for one transfer: (speed, min_gap) (2, N) float32, and one int32 array of the
@@ -163,31 +199,26 @@ class SumoMergeEnv:
         return jnp.stack([control.speed, min_gap]), jnp.concatenate([a.astype(jnp.int32) for a in ints])
 
     def _int_sizes(self) -> tuple:
-        """Sizes of the parts of ``_after``'s int32 input: ``INT_FIELDS`` (N each), lane change (N), arrivals
-        and backlog (L each), step, next id, ``Counters`` and the profiler's invalid counts."""
-        n, lanes = self.num_slots, self.num_lanes
-        return (n,) * len(INT_FIELDS) + (n, lanes, lanes, 1, 1, len(COUNTER_NAMES), len(PROFILER_REASONS))
+        """Sizes of the parts of ``_after``'s int32 input: the lanes (N), arrivals and departures per entry lane
+        (L each) and the profiler's invalid counts."""
+        return (self.num_slots, self.num_lanes, self.num_lanes, len(PROFILER_REASONS))
 
     def _after_step(self, key, params: SimParams, packed: tuple, floats, ints, flags):
-        """The snapshot from the packed slot arrays (``FLOAT_FIELDS`` (4, N); the int32 parts of ``_int_sizes``
-        one after the other; ``BOOL_FIELDS`` then ``EVENT_FLAGS`` (9, N)), ``MergeEnv.after_sim_step`` on it and
-        its ``env_step_metrics`` packed as one float32 row. Returns the observation, the next state and the
-        step's (reward, done, reward terms) packed (``Packing``) and the row."""
+        """The snapshot (``_snapshot``) from what was read, packed (``FLOAT_FIELDS`` (4, N); the int32 parts of
+        ``_int_sizes`` one after the other; ``BOOL_FIELDS`` then ``EVENT_FLAGS`` (6, N)), ``MergeEnv.after_sim_step``
+        on it and its ``env_step_metrics`` packed as one float32 row. Returns the observation, the next state and
+        the step's (reward, done, reward terms, events) packed (``Packing``) and the row."""
         state = self._packing.unpack(packed)
-        parts = jnp.split(ints, np.cumsum(self._int_sizes())[:-1])
-        *slot_ints, lane_change, arrivals, backlog, step, next_id, counters, invalid = parts
-        arrays = {**dict(zip(FLOAT_FIELDS, floats)), **dict(zip(INT_FIELDS, slot_ints)),
-                  **dict(zip(BOOL_FIELDS, flags[:len(BOOL_FIELDS)]))}
-        events = StepEvents(lane_change=lane_change, arrivals=arrivals,
-                            **dict(zip(EVENT_FLAGS, flags[len(BOOL_FIELDS):])))
-        new_sim = self._build_state(params, arrays, backlog, step[0], next_id[0], dict(zip(COUNTER_NAMES, counters)))
+        lane, arrivals, departed, invalid = jnp.split(ints, np.cumsum(self._int_sizes())[:-1])
+        read = {**dict(zip(FLOAT_FIELDS, floats)), **dict(zip(BOOL_FIELDS + EVENT_FLAGS, flags)), "lane": lane}
+        new_sim, events = self._snapshot(params, state.sim, read, arrivals, departed)
         obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
         info = dict(reward_terms=terms, invalid_actions=dict(zip(PROFILER_REASONS, invalid)), agents=state.agents,
                     events=events, sim_state=new_sim)
         row = env_step_metrics(self.env, params, state, reward, done, info)
         self._row_names = tuple(sorted(row))  # static: set while tracing
-        self._outcome_packing = Packing.of((reward, done, terms))
-        return (obs, self._packing.pack(next_state), self._outcome_packing.pack((reward, done, terms)),
+        self._outcome_packing = Packing.of((reward, done, terms, events))
+        return (obs, self._packing.pack(next_state), self._outcome_packing.pack((reward, done, terms, events)),
                 jnp.stack([row[k].astype(jnp.float32) for k in self._row_names]))
 
     @property
@@ -215,19 +246,20 @@ class SumoMergeEnv:
         self._running = True
         n = self.num_slots
         f32, i32 = np.zeros(n, np.float32), np.zeros(n, np.int32)
+        # what the host keeps per slot (read from SUMO or set in it); the rest of the snapshot is the program's
         self._arrays = dict(active=np.zeros(n, bool), x=f32.copy(), v=f32.copy(), accel=f32.copy(), lane=i32.copy(),
                             is_av=np.zeros(n, bool), from_ramp=np.zeros(n, bool),
-                            min_gap=np.full(n, self.cfg.driver.min_gap, np.float32), vehicle_id=i32 - 1,
-                            stopped=np.zeros(n, bool), lane_changes=i32.copy(), depart_step=i32.copy())
+                            min_gap=np.full(n, self.cfg.driver.min_gap, np.float32))
         self._vid = [None] * n          # slot -> SUMO id
         self._slot = {}                 # SUMO id -> slot
         self._controlled = np.zeros(n, bool)  # modes set for an agent
         self._speed_set = np.zeros(n, bool)   # a speed commanded in the last step
-        self._counters = {k: 0 for k in COUNTER_NAMES}
-        self._backlog = np.zeros(self.num_lanes, np.int32)
-        self._step, self._next_id, self.teleports = 0, 0, 0
-        obs, state = self._from_sim(self.params, self._build(self.params, self._arrays, self._backlog, np.int32(0),
-                                                             np.int32(0), self._counters))
+        self._step, self.teleports = 0, 0
+        empty = dict(self._arrays, vehicle_id=i32 - 1, stopped=np.zeros(n, bool), lane_changes=i32,
+                     depart_step=i32)
+        zero = np.int32(0)
+        obs, state = self._from_sim(self.params, self._build(self.params, empty, np.zeros(self.num_lanes, np.int32),
+                                                             zero, zero, Counters(*(zero,) * len(COUNTER_NAMES))))
         if self._packing is None:
             self._packing = Packing.of(state)
         self._packed, self._state = self._pack(state), state
@@ -247,7 +279,7 @@ class SumoMergeEnv:
     @property
     def counters(self) -> dict:
         """The run's cumulative ``Counters`` (inserted, exited, collided, ramp_success, ...), as ints."""
-        return dict(self._counters)
+        return {name: int(getattr(self.state.sim.counters, name)) for name in COUNTER_NAMES}
 
     @property
     def vehicle_ids(self) -> list:
@@ -266,20 +298,48 @@ class SumoMergeEnv:
         ids_before = list(self._vid)
         obs, info = self.advance(key, action)
         reward, done, terms = self.outcome()
-        info.update(reward_terms=terms, sim_state=self.state.sim, vehicle_ids=ids_before)
+        info.update(reward_terms=terms, sim_state=self.state.sim, vehicle_ids=ids_before, events=self.events(),
+                    metrics=self.metrics(info.pop("metrics_row")))
         return obs, self.state, reward, done, info
 
     def outcome(self) -> tuple:
         """The last step's ``(reward, done, reward_terms)`` as NumPy arrays (``step`` returns them)."""
-        return self._outcome_packing.unpack(jax.device_get(self._outcome))
+        return self._outcome_packing.unpack(jax.device_get(self._outcome))[:3]
 
-    def advance(self, key: jax.Array, action: HybridAction):
-        """``step`` without unpacking what its caller may not need: ``(obs, info)``, the info without
-        ``reward_terms``, ``sim_state`` and ``vehicle_ids`` (``state``, ``packed_state`` and ``outcome()`` hold
-        the new state and the step's reward)."""
+    def events(self) -> StepEvents:
+        """The last step's ``StepEvents`` as NumPy arrays (``step``'s ``info["events"]``)."""
+        return self._outcome_packing.unpack(jax.device_get(self._outcome))[3]
+
+    def metrics(self, row) -> dict:
+        """``advance``'s ``info["metrics_row"]`` (or several stacked, (T, M)) as ``{name: float or (T,) array}``:
+        ``rollout.env_step_metrics``, the fast simulator's per-step row."""
+        row = np.asarray(row)
+        return {name: (row[..., i].item() if row.ndim == 1 else row[:, i]) for i, name in enumerate(self._row_names)}
+
+    def decider(self, policy):
+        """``policy(key, obs, state, params) -> HybridAction`` compiled with the profiling and decoding of its action
+        (``MergeEnv.act``) as one program ``g(packed_state, key, obs, params) -> Decision``; ``advance`` takes the
+        ``Decision`` in place of the action and then makes no compiled call of its own before SUMO steps."""
+        def decide(packed, key, obs, params):
+            action = policy(key, obs, self._packing.unpack(packed), params)
+            return Decision(action, self._act_step(params, packed, action))
+        return jax.jit(decide)
+
+    def advance(self, key: jax.Array, action):
+        """``step`` without unpacking what its caller may not need: ``(obs, info)``; ``action`` is a
+        ``HybridAction`` or a ``Decision`` of ``decider``. The info has ``invalid_actions``, ``checked_kind``,
+        ``agents`` and ``metrics_row``, the step's ``env_step_metrics`` as an (M,) array on the device (``metrics``
+        names it); ``state``, ``packed_state``, ``outcome()`` and ``events()`` hold the rest. ``obs`` is ready
+        when it returns (the step's compiled call has finished)."""
         if not self._running:
             raise TwinError("call reset() before step()")
-        (speed, min_gap), ints = jax.device_get(self._act(self.params, self._packed, action))
+        if isinstance(action, Decision):
+            acted, action = action.control, action.action
+        else:
+            acted = self._act(self.params, self._packed, action)
+        # np.asarray, not jax.device_get: device_get's asynchronous copies hand each array to another thread
+        # (about 0.08 ms per step here, BENCHMARKS.md 2026-12-16 twin13)
+        (speed, min_gap), ints = (np.asarray(x) for x in acted)
         n = self.num_slots
         lane_change, checked, speed_mask, agents = ints[:4 * n].reshape(4, n)
         speed_mask, agents, invalid, bad_kinds = speed_mask != 0, agents != 0, ints[4 * n:-1], ints[-1]
@@ -287,18 +347,15 @@ class SumoMergeEnv:
             check_kinds(np.asarray(action.kind), agents)
         self._apply(agents, speed, speed_mask, lane_change, min_gap)
         self.libsumo.simulationStep()
-        events = self._read()
-        a = self._arrays
-        flags = np.stack([a[k] for k in BOOL_FIELDS] + [getattr(events, k) for k in EVENT_FLAGS])
-        ints = np.concatenate([a[k] for k in INT_FIELDS] + [
-            events.lane_change, events.arrivals, self._backlog, np.array([self._step, self._next_id]),
-            np.array([self._counters[k] for k in COUNTER_NAMES]), invalid]).astype(np.int32)
+        a, (events, arrivals, departed) = self._arrays, self._read()
+        flags = np.stack([a[k] for k in BOOL_FIELDS] + list(events))
+        ints = np.concatenate([a["lane"], arrivals, departed, invalid]).astype(np.int32)
         obs, self._packed, self._outcome, row = self._after(key, self.params, self._packed,
                                                             np.stack([a[k] for k in FLOAT_FIELDS]), ints, flags)
         self._state = None
         info = dict(invalid_actions=dict(zip(PROFILER_REASONS, invalid)), checked_kind=checked, agents=agents,
-                    events=events, metrics=dict(zip(self._row_names, np.asarray(row).tolist())))
-        return obs, info
+                    metrics_row=row)
+        return jax.block_until_ready(obs), info
 
     def _apply(self, agents, speed, speed_mask, lane_change, min_gap) -> None:
         """The decoded control of the agents, in libsumo (module docstring, step 1): one setter call per change."""
@@ -339,12 +396,12 @@ class SumoMergeEnv:
                 counts[lane] += 1
         return counts
 
-    def _read(self) -> StepEvents:
-        """SUMO after ``simulationStep`` -> slot arrays, counters and the step's events (module docstring, step 3)."""
-        ts, a, c = self.libsumo, self._arrays, self._counters
-        n, lane_map, m = self.num_slots, self.scenario.lane_map, self.cfg.metrics
-        road = self.cfg.road
-        prev_active, prev_lane, prev_v = a["active"].copy(), a["lane"].copy(), a["v"].copy()
+    def _read(self) -> tuple:
+        """SUMO after ``simulationStep`` -> the slot arrays and what SUMO reports of the step (module docstring,
+        step 3): ``((inserted, exited, collided) (N,) each, arrivals (L,), departures (L,))``; the accounting is
+        the after-step program's (``_snapshot``)."""
+        ts, a = self.libsumo, self._arrays
+        n, lane_map = self.num_slots, self.scenario.lane_map
         collided_ids = set(ts.simulation.getCollidingVehiclesIDList())
         gone_ids = set(ts.simulation.getArrivedIDList()) | collided_ids
         self.teleports += len(ts.simulation.getStartingTeleportIDList())
@@ -359,8 +416,8 @@ class SumoMergeEnv:
             exited[slot] = not collided[slot]
             self._vid[slot] = None
             self._controlled[slot] = self._speed_set[slot] = False
+        free, prev_v = ~a["active"], a["v"].copy()  # a slot freed in this step is not reused before the next
         a["active"] &= ~(exited | collided)
-        free = ~prev_active  # a slot freed in this step is not reused before the next
 
         inserted = np.zeros(n, bool)
         ids = ts.vehicle.getIDList()
@@ -383,33 +440,16 @@ class SumoMergeEnv:
                 inserted[slot] = True
                 a["active"][slot], a["is_av"][slot] = True, ts.vehicle.getTypeID(vid) == AV_TYPE
                 a["from_ramp"][slot] = placed[i][0] == 0
-                a["min_gap"][slot], a["vehicle_id"][slot], a["depart_step"][slot] = self.cfg.driver.min_gap, self._next_id, self._step
-                a["stopped"][slot], a["lane_changes"][slot] = False, 0
-                self._next_id += 1
+                a["min_gap"][slot] = self.cfg.driver.min_gap
             lane, offset = np.array(placed).T
             a["lane"][slots] = lane
             a["x"][slots] = offset + np.array([get.getLanePosition(vid) for vid in ids])
             a["v"][slots] = np.array([get.getSpeed(vid) for vid in ids])
-
+        # acceleration = (v - v_prev) / dt, 0 in the insertion step; on the host: the program's division by the
+        # step length, fused with the jerk's, rounds unlike the float32 division the results were recorded with
         stayed = a["active"] & ~inserted
         a["accel"] = np.where(stayed, (a["v"] - prev_v) / self.dt, 0.0).astype(np.float32)
-        lane_change = np.where(stayed, np.clip(a["lane"] - prev_lane, -1, 1), 0).astype(np.int32)
-        a["lane_changes"] += lane_change != 0
-        # Simulator.step's accounting (zmerge_jax.accounting); movement comes before lane changes, so "on the
-        # acceleration lane after moving" is the lane before the step; SUMO removes colliding vehicles at once.
-        a["stopped"], newly_stopped = stops(road.merge_start, m.stop_speed, stayed, prev_lane, a["x"], a["v"],
-                                            a["stopped"])
-        merged, merge_success, ramp_failed = ramp_events(a["from_ramp"], prev_lane, a["lane"], stayed, a["stopped"],
-                                                         newly_stopped, collided, np.zeros(n, bool))
-
-        # the insertion backlog (SUMO's pending vehicles per lane): loaded in, departed out
-        arrivals = self._count_per_lane(ts.simulation.getLoadedIDList())
-        self._backlog = self._backlog + arrivals - self._count_per_lane(ts.simulation.getDepartedIDList())
-
-        counters = Counters(**c).add(inserted=inserted, exited=exited, collided=collided, is_av=a["is_av"],
-                                     from_ramp=a["from_ramp"], merged=merged, merge_success=merge_success,
-                                     ramp_failed=ramp_failed, lane_change=lane_change)
-        self._counters = {name: int(getattr(counters, name)) for name in COUNTER_NAMES}
         self._step += 1
-        return StepEvents(exited=exited, collided=collided, merged=merged, merge_success=merge_success,
-                          lane_change=lane_change, inserted=inserted, arrivals=arrivals)
+        # the insertion backlog (SUMO's pending vehicles per lane): loaded in, departed out
+        return ((inserted, exited, collided), self._count_per_lane(ts.simulation.getLoadedIDList()),
+                self._count_per_lane(ts.simulation.getDepartedIDList()))

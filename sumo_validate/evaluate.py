@@ -133,8 +133,9 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
     with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
         params = twin.params
         obs, _ = twin.reset(seed)
-        # the policy and the trace read the state packed (SumoMergeEnv.on_state); the observer gets it unpacked
-        decide = twin.on_state(lambda state, key, obs_, p: policy(key, obs_, state, p))
+        # the policy (with the profiling and decoding of its action: SumoMergeEnv.decider) and the trace read the
+        # state packed; the observer gets it unpacked
+        decide = twin.decider(policy)
         trace_fn = twin.on_state(lambda state, p, events: (merge_stats(p, state.sim, events), (
             state.sim.vehicles.x, state.sim.vehicles.v, state.sim.vehicles.lane, state.sim.vehicles.active)))
         keys = step_keys(jax.random.PRNGKey(seed), twin.num_steps)
@@ -144,25 +145,25 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
             if observer is not None:
                 state_before, ids_before = twin.state, twin.vehicle_ids
             t0 = time.perf_counter()
-            action = jax.block_until_ready(decide(twin.packed_state, key_policy, obs, params))
+            decision = jax.block_until_ready(decide(twin.packed_state, key_policy, obs, params))
             t1 = time.perf_counter()
-            obs, info = twin.advance(key_step, action)
-            rows.append(info["metrics"])  # rollout.env_step_metrics, as floats
+            obs, info = twin.advance(key_step, decision)
             t2 = time.perf_counter()
+            rows.append(info["metrics_row"])  # rollout.env_step_metrics, on the device until the run ends
             if spec.trace:
-                merge, vehicles = jax.device_get(trace_fn(twin.packed_state, params, info["events"]))
+                merge, vehicles = jax.device_get(trace_fn(twin.packed_state, params, twin.events()))
                 merges.append(merge)
                 traj.append(vehicles)
             if observer is not None:
-                info.update(reward_terms=twin.outcome()[2], sim_state=twin.state.sim,
-                            vehicle_ids=ids_before)  # as SumoMergeEnv.step's info
-                observer(state_before, action, info)
+                info.update(reward_terms=twin.outcome()[2], sim_state=twin.state.sim, vehicle_ids=ids_before,
+                            events=twin.events(), metrics=twin.metrics(info["metrics_row"]))  # as step's info
+                observer(state_before, decision.action, info)
             decision_s.append(t1 - t0)
             step_s.append(t2 - t0)
             if progress is not None and (t + 1) % PROGRESS_EVERY == 0:
                 progress.put((seed, PROGRESS_EVERY))
         teleports = twin.teleports
-    series = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+        series = twin.metrics(np.stack(jax.device_get(rows)).astype(np.float64))
     series["decision_ms"] = np.array(decision_s) * MS
     series["step_ms"] = np.array(step_s) * MS
     # the series carry every counter's per-step increase (``count_*``), as the fast simulator's do

@@ -81,7 +81,8 @@ def main() -> int:
         keys = step_keys(jax.random.PRNGKey(SEED), twin.num_steps)
         for t in range(twin.num_steps):
             t0 = clock()
-            action = jax.block_until_ready(decide(twin.packed_state, keys[t][0], obs, params))
+            action = jax.block_until_ready(decide(twin.packed_state, keys[t][0], obs, *(
+                (params,) if args.separate_act else ())))
             t1 = clock()
             obs, info = twin.advance(keys[t][1], action)
             t2 = clock()

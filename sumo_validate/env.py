@@ -131,8 +131,12 @@ class SumoMergeEnv:
         self.num_steps = int(round(self.scenario.duration / self.dt))
         self._from_sim = jax.jit(self.env.state_from_sim)
         self._build = jax.jit(self._build_state)
-        self._act = jax.jit(self._act_step)
-        self._after = jax.jit(self._after_step)
+        # the compiled calls take the parameters packed too (one array instead of 56 leaves: about 0.01 ms less per
+        # call to hand over, BENCHMARKS.md 2026-12-16 twin13)
+        self._params_packing = Packing.of(self.params)
+        self._packed_params = self._params_packing.pack(self.params)
+        self._act = jax.jit(lambda pp, *a: self._act_step(self._params_packing.unpack(pp), *a))
+        self._after = jax.jit(lambda key, pp, *a: self._after_step(key, self._params_packing.unpack(pp), *a))
         self._pack = jax.jit(lambda state: self._packing.pack(state))
         self._unpack = jax.jit(lambda packed: self._packing.unpack(packed))
         self._row_names: tuple = ()  # env_step_metrics' keys, in the order of the packed row
@@ -318,12 +322,15 @@ class SumoMergeEnv:
 
     def decider(self, policy):
         """``policy(key, obs, state, params) -> HybridAction`` compiled with the profiling and decoding of its action
-        (``MergeEnv.act``) as one program ``g(packed_state, key, obs, params) -> Decision``; ``advance`` takes the
-        ``Decision`` in place of the action and then makes no compiled call of its own before SUMO steps."""
-        def decide(packed, key, obs, params):
+        (``MergeEnv.act``) as one program, on the twin's parameters: ``g(packed_state, key, obs) -> Decision``;
+        ``advance`` takes the ``Decision`` in place of the action and then makes no compiled call of its own before
+        SUMO steps."""
+        def decide(packed, key, obs, packed_params):
+            params = self._params_packing.unpack(packed_params)
             action = policy(key, obs, self._packing.unpack(packed), params)
             return Decision(action, self._act_step(params, packed, action))
-        return jax.jit(decide)
+        compiled = jax.jit(decide)
+        return lambda packed, key, obs: compiled(packed, key, obs, self._packed_params)
 
     def advance(self, key: jax.Array, action):
         """``step`` without unpacking what its caller may not need: ``(obs, info)``; ``action`` is a
@@ -336,7 +343,7 @@ class SumoMergeEnv:
         if isinstance(action, Decision):
             acted, action = action.control, action.action
         else:
-            acted = self._act(self.params, self._packed, action)
+            acted = self._act(self._packed_params, self._packed, action)
         # np.asarray, not jax.device_get: device_get's asynchronous copies hand each array to another thread
         # (about 0.08 ms per step here, BENCHMARKS.md 2026-12-16 twin13)
         (speed, min_gap), ints = (np.asarray(x) for x in acted)
@@ -350,7 +357,7 @@ class SumoMergeEnv:
         a, (events, arrivals, departed) = self._arrays, self._read()
         flags = np.stack([a[k] for k in BOOL_FIELDS] + list(events))
         ints = np.concatenate([a["lane"], arrivals, departed, invalid]).astype(np.int32)
-        obs, self._packed, self._outcome, row = self._after(key, self.params, self._packed,
+        obs, self._packed, self._outcome, row = self._after(key, self._packed_params, self._packed,
                                                             np.stack([a[k] for k in FLOAT_FIELDS]), ints, flags)
         self._state = None
         info = dict(invalid_actions=dict(zip(PROFILER_REASONS, invalid)), checked_kind=checked, agents=agents,

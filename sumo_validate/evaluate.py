@@ -145,7 +145,7 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
             if observer is not None:
                 state_before, ids_before = twin.state, twin.vehicle_ids
             t0 = time.perf_counter()
-            decision = jax.block_until_ready(decide(twin.packed_state, key_policy, obs, params))
+            decision = jax.block_until_ready(decide(twin.packed_state, key_policy, obs))
             t1 = time.perf_counter()
             obs, info = twin.advance(key_step, decision)
             t2 = time.perf_counter()

@@ -139,7 +139,7 @@ if a["clock"] == "cpu":  # run_seed's own timings, read from the process's CPU c
     ev.time = types.SimpleNamespace(perf_counter=time.process_time)
 spec = ev.EvalSpec(config=a["config"], overrides=tuple(a["overrides"]), policy=a["policy"], duration=a["duration"],
                    settings=SumoSettings(cache_dir=a["cache_dir"]))
-r = ev.run_seed(spec, a["seed"])
+r = ev.run_seed(spec, a["seed"], **({"core": 0} if hasattr(ev, "pin_to_core") else {}))  # as a sumo-eval worker
 s, series = r["summary"], r["series"]
 print(json.dumps(dict(loop_s=float(series["step_ms"][1:].sum()) / 1e3, steps=len(series["step_ms"]) - 1,
                       vehicle_steps=float(series["active"][1:].sum()), agent_steps=float(series["agent_steps"][1:].sum()),

@@ -116,12 +116,40 @@ def step_keys(key, num_steps: int) -> np.ndarray:
     return np.asarray(jax.jit(lambda k: jax.lax.scan(body, k, None, length=num_steps)[1])(key))
 
 
-def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
+def pin_to_core(core: int = 0) -> int | None:
+    """Run this process on one CPU core (the ``core``-th it may use, modulo their number), if JAX has not started in
+    it.
+
+    A seed's process makes three small compiled calls per step; XLA's CPU runtime hands their work to a pool of
+    threads, one per core the process may use, and on this 2-core machine moving it between the cores cost more
+    than it saved (the closed-loop step, BENCHMARKS.md 2026-12-16 twin13). Pinned before JAX starts, the pools
+    are sized for one core. Where JAX's backend has started (e.g. a test process) this would pin the calling thread
+    only, so it does nothing. Returns the core, or None. The results are the same either way."""
+    import sys
+
+    if not hasattr(os, "sched_setaffinity") or ("jax" in sys.modules and _jax_started()):
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    core = allowed[core % len(allowed)]
+    os.sched_setaffinity(0, {core})
+    return core
+
+
+def _jax_started() -> bool:
+    from jax._src import xla_bridge  # no public API tells whether the backend (and its threads) exists yet
+
+    return getattr(xla_bridge, "backends_are_initialized", lambda: True)()
+
+
+def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None, core: int | None = None) -> dict:
     """One closed-loop SUMO run; returns ``{"seed", "summary", "series"}`` (series: name -> (T,) array).
 
     ``progress`` (optional): a queue that receives ``(seed, steps done since the last message)``.
     ``observer`` (optional): called after each step with ``(state before the step, action, info)``.
+    ``core`` (a local worker's, with ``spec.settings.pin_cpu``): the process runs on that core (``pin_to_core``).
     """
+    if core is not None and spec.settings.pin_cpu:
+        pin_to_core(core)
     import jax
 
     from zmerge_jax.metrics import merge_stats, summarize, summarize_agents, traffic_summary
@@ -246,9 +274,9 @@ def write_results(out: Path, spec: EvalSpec, seeds: list, summaries: dict, failu
 # --------------------------------------------------------------------------------------------------
 # Running seeds
 # --------------------------------------------------------------------------------------------------
-def _worker(spec: EvalSpec, seed: int, out: str, progress) -> None:
+def _worker(spec: EvalSpec, seed: int, out: str, progress, core: int) -> None:
     try:
-        write_seed(Path(out), run_seed(spec, seed, progress))
+        write_seed(Path(out), run_seed(spec, seed, progress, core=core))
     except BaseException:
         _atomic_write(Path(out) / f"seed_{seed}.error.txt", traceback.format_exc())
         raise
@@ -268,12 +296,14 @@ def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> No
     lock) can then only break its own channel, never block the others (a shared queue did: the surviving
     worker hung at exit, waiting for the lock its killed neighbour held)."""
     ctx = multiprocessing.get_context("spawn")  # no fork after JAX has started; one libsumo per process
-    waiting, running, channels = list(seeds), {}, {}
+    waiting, running, channels, cores = list(seeds), {}, {}, {}
     while waiting or running:
         while waiting and len(running) < workers:
             seed = waiting.pop(0)
             channels[seed] = ctx.Queue()
-            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed]), daemon=True,
+            # each running worker on a core of its own (pin_to_core), while there are as many cores
+            cores[seed] = min(range(len(running) + 1), key=lambda c: (list(cores.values()).count(c), c))
+            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed], cores[seed]), daemon=True,
                                name=f"{WORKER_NAME}{seed}")
             proc.start()
             running[seed] = proc
@@ -285,7 +315,7 @@ def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> No
             if proc.exitcode == 0:
                 _drain(channels[seed], on_progress)  # what it wrote just before it ended
             proc.join()
-            del running[seed]
+            del running[seed], cores[seed]
             channels.pop(seed).close()
             result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
             if proc.exitcode == 0 and result_file.is_file():

@@ -41,6 +41,7 @@ class SumoSettings:
     av_lane_change_mode: int = 0     # laneChangeMode of an AV whose lane changes the agent chooses
     lane_width: float = 3.2          # m, SUMO's default; the ramp starts mainline_lanes widths to the right (drawing only)
     length_tolerance: float = 0.01   # m, allowed difference between a built lane's length and the config
+    pin_cpu: bool = True             # a seed's own process runs on one CPU core (evaluate.pin_to_core; speed only)
 
     def __post_init__(self):
         if self.collision_action not in COLLISION_ACTIONS:
@@ -65,8 +66,8 @@ class SumoSettings:
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
     def scenario_fields(self) -> dict:
-        """The settings that change the built files (everything but where they are kept)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "cache_dir"}
+        """The settings that change the built files (everything but where they are kept and how a run is placed)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in ("cache_dir", "pin_cpu")}
 
 
 def import_sumo():

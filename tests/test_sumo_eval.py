@@ -147,3 +147,28 @@ def test_ray_backend_without_ray_says_what_to_install(tmp_path, cache, capsys):
     rc = main(["sumo-eval", "--policy", "keep", "--config", str(DEFAULT_CONFIG), "--seeds", "1", "--duration", "1",
                "--backend", "ray", "--cache-dir", cache, "--out", str(tmp_path / "o"), *SMALL])
     assert rc == 2 and "pip install -e '.[ray]'" in capsys.readouterr().err
+
+
+PIN_CHILD = """
+import os, sys
+import sumo_validate.evaluate as ev
+core = ev.pin_to_core(int(sys.argv[1]))
+print(core, sorted(os.sched_getaffinity(0)))
+import jax
+jax.numpy.ones(1).block_until_ready()
+os.sched_setaffinity(0, set(range(os.cpu_count())))
+print(ev.pin_to_core(0))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this platform")
+def test_a_seed_process_is_pinned_to_one_core_only_before_jax_starts():
+    import subprocess
+    import sys
+
+    allowed = sorted(os.sched_getaffinity(0))
+    out = subprocess.run([sys.executable, "-c", PIN_CHILD, "1"], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout.split("\n")
+    core = allowed[1 % len(allowed)]
+    assert out[0] == f"{core} [{core}]"   # the second core it may use, and only that one
+    assert out[1] == "None"               # JAX's threads exist: nothing is pinned

@@ -34,19 +34,30 @@ TIMING = ("decision_ms", "step_ms", "wall_s")  # prefixes of what is measured, n
 def run_case(name: str, cache_dir: str, keys=None) -> dict:
     """The case's summary and series digest; ``keys``: the series to digest (default: all of them), so that
     a series added since the reference was recorded leaves the comparison of the others intact."""
-    from sumo_validate.evaluate import EvalSpec, run_seed
-    from sumo_validate.settings import SumoSettings
+    from sumo_validate.evaluate import run_seed
 
-    policy, overrides, seed = CASES[name]
-    spec = EvalSpec(config=str(ROOT / "configs" / "default.yaml"), overrides=COMMON + overrides, policy=policy,
-                    duration=DURATION_S, settings=SumoSettings(cache_dir=cache_dir))
+    spec, seed = case_spec(name, cache_dir), CASES[name][2]
     result = run_seed(spec, seed)
     summary = {k: v for k, v in result["summary"].items() if not k.startswith(TIMING)}
-    series = {k: v for k, v in result["series"].items() if not k.startswith(TIMING) and (keys is None or k in keys)}
-    digest = hashlib.sha256()
+    return dict(summary=summary, **digest(result["series"], keys))
+
+
+def case_spec(name: str, cache_dir: str):
+    from sumo_validate.evaluate import EvalSpec
+    from sumo_validate.settings import SumoSettings
+
+    policy, overrides, _ = CASES[name]
+    return EvalSpec(config=str(ROOT / "configs" / "default.yaml"), overrides=COMMON + overrides, policy=policy,
+                    duration=DURATION_S, settings=SumoSettings(cache_dir=cache_dir))
+
+
+def digest(series: dict, keys=None) -> dict:
+    """The series' (all but the timings, or ``keys``) sha256 over every step, their names and their sums."""
+    series = {k: v for k, v in series.items() if not k.startswith(TIMING) and (keys is None or k in keys)}
+    sha = hashlib.sha256()
     for k in sorted(series):
-        digest.update(k.encode() + np.asarray(series[k], np.float64).tobytes())
-    return dict(summary=summary, series_sha256=digest.hexdigest(), series_keys=sorted(series),
+        sha.update(k.encode() + np.asarray(series[k], np.float64).tobytes())
+    return dict(series_sha256=sha.hexdigest(), series_keys=sorted(series),
                 series_sums={k: float(np.sum(series[k])) for k in sorted(series)})
 
 
@@ -67,6 +78,53 @@ def test_per_seed_results_are_those_of_the_getter_code_path(name, tmp_path_facto
     for key, value in expected["series_sums"].items():
         assert got["series_sums"][key] == value, key
     assert got["series_sha256"] == expected["series_sha256"]  # and every step of every series
+
+
+def test_the_step_api_gives_the_results_of_run_seeds_loop(tmp_path_factory):
+    """``SumoMergeEnv.step`` with a ``HybridAction`` (its own profiling call, the metrics as a dict per step) steps
+    as ``run_seed``'s loop does (the policy and the profiling as one program, ``decider``, and ``advance``)."""
+    pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
+    import jax
+
+    from sumo_validate.env import SumoMergeEnv
+    from sumo_validate.evaluate import resolve, step_keys
+
+    name = "random_baseline3_pr04"  # actions of every kind, agents that come and go
+    expected = json.loads(REFERENCE.read_text())["cases"][name]
+    spec, seed = case_spec(name, str(tmp_path_factory.getbasetemp() / "sumo_cache")), CASES[name][2]
+    cfg, policy = resolve(spec)
+    rows = []
+    with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
+        obs, state = twin.reset(seed)
+        decide = jax.jit(policy)
+        for key_policy, key_step in step_keys(jax.random.PRNGKey(seed), twin.num_steps):
+            obs, state, _, _, info = twin.step(key_step, decide(key_policy, obs, state, twin.params))
+            rows.append(info["metrics"])
+    series = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+    assert digest(series, set(expected["series_keys"])) == {k: expected[k] for k in
+                                                            ("series_sha256", "series_keys", "series_sums")}
+
+
+def test_a_sumo_eval_worker_on_one_core_gives_the_same_results(tmp_path):
+    """``run_seeds``' local worker (its own process, pinned to one core: ``SumoSettings.pin_cpu``) gives the
+    reference results too."""
+    pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
+    from sumo_validate.evaluate import run_seeds
+
+    name = "rule_zmerge_pr06"
+    expected = json.loads(REFERENCE.read_text())["cases"][name]
+    spec, seed = case_spec(name, str(tmp_path / "sumo_cache")), CASES[name][2]
+    assert spec.settings.pin_cpu
+    results = run_seeds(spec, [seed], tmp_path / "out", workers=1, show_progress=False)
+    assert results["finished"] == [seed], results["failed"]
+    got = results["per_seed"][0]
+    for key, value in expected["summary"].items():
+        if isinstance(value, float) and np.isnan(value):
+            assert np.isnan(got[key]), key
+        elif isinstance(value, float):
+            assert got[key] == pytest.approx(value, rel=SUMMARY_RTOL, abs=0), key
+        else:
+            assert got[key] == value, key
 
 
 def main() -> int:

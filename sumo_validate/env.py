@@ -15,28 +15,29 @@ Each step:
    gets SUMO's default modes back.
 2. ``simulationStep()``: SUMO moves, changes lanes, detects collisions (``--collision.action remove
    --collision.mingap-factor`` from the config) and inserts.
-3. SUMO's vehicles are read into the fixed-slot ``SimState`` (``Simulator.state_from_arrays`` plus an
-   ``active`` mask; lane, lane position and speed by libsumo's getters, which cost less here than
-   libsumo's subscriptions, BENCHMARKS.md): a vehicle keeps its slot while on the road, a slot
-   freed in a step is not reused in that step (as in zmerge_jax), x = the edge's offset + the lane
-   position of the front bumper, acceleration = (v - v_prev) / dt, 0 in the insertion step. Departures,
-   arrivals (exits), collisions, merges, lane changes, the insertion backlog (SUMO's pending vehicles per
-   lane) and new arrivals into it (loaded vehicles per lane) become the step's ``StepEvents`` and
-   ``Counters`` with the accounting of ``Simulator.step`` (a ramp vehicle fails when it first stops on
-   the acceleration lane or is removed by a collision before or in its merge step; it succeeds when it
-   reaches lane 1 without having stopped).
-4. ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
-   ``rollout.env_step_metrics`` (the same per-step metrics as the fast simulator's, the agents' sums
-   included) run on the snapshot, with the building of the snapshot, as one compiled call.
+3. SUMO's vehicles are read into fixed slots (lane, lane position and speed by libsumo's getters, which
+   cost less here than libsumo's subscriptions, BENCHMARKS.md): a vehicle keeps its slot while on the road,
+   a slot freed in a step is not reused in that step (as in zmerge_jax), x = the edge's offset + the lane
+   position of the front bumper, acceleration = (v - v_prev) / dt, 0 in the insertion step; departures,
+   exits and collisions from SUMO's lists, and the vehicles loaded and departed per entry lane.
+4. One compiled call does the rest on the device, from those arrays and the snapshot before the step that
+   it holds (``_snapshot``): the fixed-slot ``SimState`` (``Simulator.state_from_arrays`` plus an ``active``
+   mask), the step's ``StepEvents`` and ``Counters`` with the accounting of ``Simulator.step`` (merges, lane
+   changes, stops; a ramp vehicle fails when it first stops on the acceleration lane or is removed by a
+   collision before or in its merge step; it succeeds when it reaches lane 1 without having stopped), the
+   insertion backlog (SUMO's pending vehicles per lane: loaded in, departed out), then
+   ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
+   ``rollout.env_step_metrics`` (the same per-step metrics as the fast simulator's, the agents' sums included).
 
 Per step there are two compiled calls (the action's profiling and decoding with the check of the action's
-kinds, then everything after SUMO's step) and a handful of array transfers; libsumo's setters are called only
-where a control changes. Between the compiled calls the ``EnvState`` stays on the device packed as one flat
-array per dtype (``Packing``: three arrays where the state has 50 leaves, each output array of a compiled call
-costing about as much as a small computation on this CPU); ``state`` unpacks it when it is asked for, and
-``on_state`` compiles a function of the state (a policy) that unpacks it inside. ``advance`` is ``step``
-without building the unpacked state and the info dict (``evaluate.run_seed``'s loop); both give the same
-results.
+kinds, or, with ``decider``, the policy and these as one program; then everything after SUMO's step) and a
+handful of array transfers; libsumo's setters are called only where a control changes. Between the compiled
+calls the ``EnvState`` stays on the device packed as one flat array per dtype (``Packing``: three arrays
+where the state has 50 leaves, each output array of a compiled call costing about as much as a small
+computation on this CPU), and the parameters are handed over packed too; ``state`` unpacks the state when it
+is asked for, and ``on_state`` compiles a function of the state (a policy) that unpacks it inside. ``advance``
+is ``step`` without building the unpacked state, the events and the info dict (``evaluate.run_seed``'s loop);
+both give the same results.
 
 There is no truncation: an evaluation is one run of the scenario's duration. libsumo holds one SUMO per
 process; one ``SumoMergeEnv`` at a time in a process.
@@ -452,8 +453,8 @@ class SumoMergeEnv:
             a["lane"][slots] = lane
             a["x"][slots] = offset + np.array([get.getLanePosition(vid) for vid in ids])
             a["v"][slots] = np.array([get.getSpeed(vid) for vid in ids])
-        # acceleration = (v - v_prev) / dt, 0 in the insertion step; on the host: the program's division by the
-        # step length, fused with the jerk's, rounds unlike the float32 division the results were recorded with
+        # acceleration = (v - v_prev) / dt, 0 in the insertion step, here in float32: the same division inside the
+        # after-step program, fused there with the jerk's, rounded the jerk unlike the recorded results
         stayed = a["active"] & ~inserted
         a["accel"] = np.where(stayed, (a["v"] - prev_v) / self.dt, 0.0).astype(np.float32)
         self._step += 1

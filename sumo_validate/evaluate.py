@@ -5,8 +5,9 @@
 ``zmerge_jax.agents.reference`` or a checkpoint's, through ``zmerge_jax.policy.load_policy``)
 and returns the summary of ``zmerge_jax.metrics.summarize`` and ``summarize_agents`` (rewards, the
 profiler's replacements) on the fast simulator's per-step rows (``rollout.env_step_metrics``), plus
-latencies: *decision* = the policy's forward pass for all agents of the step (jitted, until its result is
-ready), *closed-loop step* = everything of one step (policy, profiler and decoding, libsumo control,
+latencies: *decision* = the policy's forward pass for all agents of the step with the profiler and the
+decoding of its actions (one compiled call, ``SumoMergeEnv.decider``, until its result is ready),
+*closed-loop step* = everything of one step (policy, profiler and decoding, libsumo control,
 ``simulationStep``, reading SUMO back, reward, observation and metrics). The first step is left out of
 the latencies (it compiles).
 
@@ -16,7 +17,8 @@ summary) and every vehicle's trajectory (``seed_<n>_trajectory.npz``: x, v, lane
 for the sim-to-sim comparison (``sumo_validate.sweeps``).
 
 ``run_seeds`` runs seeds in separate processes (``spawn``; libsumo is one SUMO per process), at most
-``workers`` at a time, or as Ray tasks (``backend="ray"``). Each finished seed writes
+``workers`` at a time, each on a CPU core of its own (``pin_to_core``, ``SumoSettings.pin_cpu``), or as Ray
+tasks (``backend="ray"``, not pinned). Each finished seed writes
 ``seed_<n>.json`` and ``seed_<n>_series.csv`` at once; ``results.json`` (per-seed summaries, mean and
 std over the finished seeds, failures) is rewritten whenever a seed finishes. A seed that raises or whose
 process dies is reported with its error; the others go on.

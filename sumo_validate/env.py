@@ -54,7 +54,8 @@ import numpy as np
 from zmerge_jax.accounting import ramp_events, stops
 from zmerge_jax.actions import NUM_ACTIONS, PROFILER_REASONS, HybridAction, check_kinds
 from zmerge_jax.config import Config
-from zmerge_jax.dynamics.neighbours import sort_keys
+from zmerge_jax.batching import after_sim_step_on_view, view_tiers
+from zmerge_jax.dynamics.neighbours import INACTIVE_KEY, sort_keys
 from zmerge_jax.env import EnvState, MergeEnv
 from zmerge_jax.rollout import env_step_metrics
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents
@@ -137,7 +138,10 @@ class SumoMergeEnv:
         self._params_packing = Packing.of(self.params)
         self._packed_params = self._params_packing.pack(self.params)
         self._act = jax.jit(lambda pp, *a: self._act_step(self._params_packing.unpack(pp), *a))
-        self._after = jax.jit(lambda key, pp, *a: self._after_step(key, self._params_packing.unpack(pp), *a))
+        self._after = jax.jit(lambda key, pp, *a, view_slots=None: self._after_step(
+            key, self._params_packing.unpack(pp), *a, view_slots=view_slots), static_argnames="view_slots")
+        # the after-step program on the first slots where every vehicle is (no views with a lossy channel)
+        self.view_tiers = () if self.env.lossy_v2x else view_tiers(self.sim)
         self._pack = jax.jit(lambda state: self._packing.pack(state))
         self._unpack = jax.jit(lambda packed: self._packing.unpack(packed))
         self._row_names: tuple = ()  # env_step_metrics' keys, in the order of the packed row
@@ -149,8 +153,10 @@ class SumoMergeEnv:
         self._state: EnvState | None = None   # the same unpacked, once asked for
 
     # ----------------------------------------------------------------------------------------------
-    def _build_state(self, params: SimParams, arrays: dict, backlog, step, next_id, counters: Counters) -> SimState:
-        """A SimState holding ``arrays`` (N,) slot by slot, inactive where ``arrays['active']`` is False."""
+    def _build_state(self, params: SimParams, arrays: dict, backlog, step, next_id, counters: Counters,
+                     sort_slots: int | None = None) -> SimState:
+        """A SimState holding ``arrays`` (N,) slot by slot, inactive where ``arrays['active']`` is False;
+        ``sort_slots``: every vehicle is in that many first slots, which are all that is sorted."""
         base = self.sim.state_from_arrays(params, arrays["x"], arrays["v"], arrays["lane"], is_av=arrays["is_av"],
                                           from_ramp=arrays["from_ramp"], min_gap=arrays["min_gap"],
                                           accel=arrays["accel"])
@@ -158,10 +164,13 @@ class SumoMergeEnv:
         veh = base.vehicles.replace(active=active, vehicle_id=jnp.where(active, arrays["vehicle_id"], -1),
                                     stopped=arrays["stopped"], lane_changes=arrays["lane_changes"],
                                     depart_step=arrays["depart_step"])
-        return base.replace(vehicles=veh, sorted_keys=sort_keys(self.sim.layout, active, veh.lane, veh.x),
-                            backlog=backlog, step=step, next_id=next_id, counters=counters)
+        k = sort_slots or self.num_slots
+        keys = jnp.concatenate([sort_keys(self.sim.layout, active[:k], veh.lane[:k], veh.x[:k]),
+                                jnp.full((self.num_slots - k,), INACTIVE_KEY, jnp.int32)])
+        return base.replace(vehicles=veh, sorted_keys=keys, backlog=backlog, step=step, next_id=next_id,
+                            counters=counters)
 
-    def _snapshot(self, params: SimParams, prev: SimState, read: dict, arrivals, departed):
+    def _snapshot(self, params: SimParams, prev: SimState, read: dict, arrivals, departed, sort_slots=None):
         """The ``SimState`` after SUMO's step and its ``StepEvents``, from what was read (``read``: the slot arrays
         ``FLOAT_FIELDS``, ``BOOL_FIELDS``, ``EVENT_FLAGS`` and ``lane``; ``arrivals`` and ``departed`` (L,) per
         entry lane) and the snapshot before (``prev``), with ``Simulator.step``'s accounting
@@ -187,7 +196,7 @@ class SumoMergeEnv:
                                      from_ramp=read["from_ramp"], merged=merged, merge_success=merge_success,
                                      ramp_failed=ramp_failed, lane_change=lane_change)
         new_sim = self._build_state(params, arrays, prev.backlog + arrivals - departed, prev.step + 1,
-                                    prev.next_id + jnp.sum(inserted, dtype=jnp.int32), counters)
+                                    prev.next_id + jnp.sum(inserted, dtype=jnp.int32), counters, sort_slots)
         events = StepEvents(exited=read["exited"], collided=collided, merged=merged, merge_success=merge_success,
                             lane_change=lane_change, inserted=inserted, arrivals=arrivals)
         return new_sim, events
@@ -208,16 +217,22 @@ class SumoMergeEnv:
         (L each) and the profiler's invalid counts."""
         return (self.num_slots, self.num_lanes, self.num_lanes, len(PROFILER_REASONS))
 
-    def _after_step(self, key, params: SimParams, packed: tuple, floats, ints, flags):
+    def _after_step(self, key, params: SimParams, packed: tuple, floats, ints, flags, view_slots=None):
         """The snapshot (``_snapshot``) from what was read, packed (``FLOAT_FIELDS`` (4, N); the int32 parts of
         ``_int_sizes`` one after the other; ``BOOL_FIELDS`` then ``EVENT_FLAGS`` (6, N)), ``MergeEnv.after_sim_step``
         on it and its ``env_step_metrics`` packed as one float32 row. Returns the observation, the next state and
-        the step's (reward, done, reward terms, events) packed (``Packing``) and the row."""
+        the step's (reward, done, reward terms, events) packed (``Packing``) and the row. ``view_slots`` (static):
+        every vehicle before and after the step is in that many first slots, the sort and
+        ``MergeEnv.after_sim_step`` run on those (``batching.after_sim_step_on_view``: the same results)."""
         state = self._packing.unpack(packed)
         lane, arrivals, departed, invalid = jnp.split(ints, np.cumsum(self._int_sizes())[:-1])
         read = {**dict(zip(FLOAT_FIELDS, floats)), **dict(zip(BOOL_FIELDS + EVENT_FLAGS, flags)), "lane": lane}
-        new_sim, events = self._snapshot(params, state.sim, read, arrivals, departed)
-        obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
+        new_sim, events = self._snapshot(params, state.sim, read, arrivals, departed, view_slots)
+        if view_slots:
+            obs, next_state, reward, done, terms = after_sim_step_on_view(self.env, view_slots, key, params, state,
+                                                                          new_sim, events)
+        else:
+            obs, next_state, reward, done, terms = self.env.after_sim_step(key, params, state, new_sim, events)
         info = dict(reward_terms=terms, invalid_actions=dict(zip(PROFILER_REASONS, invalid)), agents=state.agents,
                     events=events, sim_state=new_sim)
         row = env_step_metrics(self.env, params, state, reward, done, info)
@@ -355,11 +370,14 @@ class SumoMergeEnv:
             check_kinds(np.asarray(action.kind), agents)
         self._apply(agents, speed, speed_mask, lane_change, min_gap)
         self.libsumo.simulationStep()
-        a, (events, arrivals, departed) = self._arrays, self._read()
+        a, (events, arrivals, departed, in_use) = self._arrays, self._read()
         flags = np.stack([a[k] for k in BOOL_FIELDS] + list(events))
         ints = np.concatenate([a["lane"], arrivals, departed, invalid]).astype(np.int32)
+        used = np.flatnonzero(in_use)
+        view = next((k for k in self.view_tiers if not used.size or used[-1] < k), None)
         obs, self._packed, self._outcome, row = self._after(key, self._packed_params, self._packed,
-                                                            np.stack([a[k] for k in FLOAT_FIELDS]), ints, flags)
+                                                            np.stack([a[k] for k in FLOAT_FIELDS]), ints, flags,
+                                                            view_slots=view)
         self._state = None
         info = dict(invalid_actions=dict(zip(PROFILER_REASONS, invalid)), checked_kind=checked, agents=agents,
                     metrics_row=row)
@@ -406,8 +424,8 @@ class SumoMergeEnv:
 
     def _read(self) -> tuple:
         """SUMO after ``simulationStep`` -> the slot arrays and what SUMO reports of the step (module docstring,
-        step 3): ``((inserted, exited, collided) (N,) each, arrivals (L,), departures (L,))``; the accounting is
-        the after-step program's (``_snapshot``)."""
+        step 3): ``((inserted, exited, collided) (N,) each, arrivals (L,), departures (L,), the slots in use
+        before or after the step (N,))``; the accounting is the after-step program's (``_snapshot``)."""
         ts, a = self.libsumo, self._arrays
         n, lane_map = self.num_slots, self.scenario.lane_map
         collided_ids = set(ts.simulation.getCollidingVehiclesIDList())
@@ -424,7 +442,7 @@ class SumoMergeEnv:
             exited[slot] = not collided[slot]
             self._vid[slot] = None
             self._controlled[slot] = self._speed_set[slot] = False
-        free, prev_v = ~a["active"], a["v"].copy()  # a slot freed in this step is not reused before the next
+        free, prev_v, in_use = ~a["active"], a["v"].copy(), a["active"].copy()  # a slot freed in this step is not reused before the next
         a["active"] &= ~(exited | collided)
 
         inserted = np.zeros(n, bool)
@@ -460,4 +478,4 @@ class SumoMergeEnv:
         self._step += 1
         # the insertion backlog (SUMO's pending vehicles per lane): loaded in, departed out
         return ((inserted, exited, collided), self._count_per_lane(ts.simulation.getLoadedIDList()),
-                self._count_per_lane(ts.simulation.getDepartedIDList()))
+                self._count_per_lane(ts.simulation.getDepartedIDList()), in_use | a["active"])

@@ -105,6 +105,44 @@ def test_the_step_api_gives_the_results_of_run_seeds_loop(tmp_path_factory):
                                                             ("series_sha256", "series_keys", "series_sums")}
 
 
+def test_the_after_step_on_slot_views_gives_the_all_slot_programs_outputs(tmp_path_factory):
+    """Every step's after-step call, made on the smallest view that holds every vehicle before and after the step
+    (``batching.after_sim_step_on_view``), returns bit for bit what the program on all slots and those on the
+    larger views return: observation, next state (neighbours, channel), reward, done, reward terms, events and
+    the metrics row. The default 128 slots, a development seed."""
+    pytest.importorskip("libsumo", reason="needs the SUMO extra: pip install -e '.[sumo]'")
+    import jax
+
+    from sumo_validate.env import SumoMergeEnv
+    from sumo_validate.evaluate import EvalSpec, resolve, step_keys
+    from sumo_validate.settings import SumoSettings
+
+    spec = EvalSpec(config=str(ROOT / "configs" / "default.yaml"), overrides=("traffic.penetration_rate=0.6",),
+                    policy="rule", duration=30.0,
+                    settings=SumoSettings(cache_dir=str(tmp_path_factory.getbasetemp() / "sumo_cache")))
+    cfg, policy = resolve(spec)
+    calls = {}
+    with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
+        assert twin.view_tiers == (32, 48) and twin.num_slots == 128
+        after = twin._after
+
+        def on_every_fitting_view(*args, view_slots=None):
+            out = after(*args, view_slots=view_slots)
+            calls[view_slots] = calls.get(view_slots, 0) + 1
+            if view_slots is not None:
+                for other in [k for k in twin.view_tiers if k > view_slots] + [None]:
+                    for got, want in zip(jax.tree_util.tree_leaves(out),
+                                         jax.tree_util.tree_leaves(after(*args, view_slots=other))):
+                        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+            return out
+        twin._after = on_every_fitting_view
+        obs, _ = twin.reset(7)
+        decide = twin.decider(policy)
+        for key_policy, key_step in step_keys(jax.random.PRNGKey(7), twin.num_steps):
+            obs, _ = twin.advance(key_step, decide(twin.packed_state, key_policy, obs))
+    assert calls.get(32, 0) > 0.9 * twin.num_steps  # most steps ran on the smallest view, each checked
+
+
 def test_a_sumo_eval_worker_on_one_core_gives_the_same_results(tmp_path):
     """``run_seeds``' local worker (its own process, pinned to one core: ``SumoSettings.pin_cpu``) gives the
     reference results too."""

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from zmerge_jax import compaction
 from zmerge_jax.actions import HybridAction
-from zmerge_jax.env import EnvState, MergeEnv
+from zmerge_jax.env import EnvState, MergeEnv, road_sums
 from zmerge_jax.simulator import Simulator
 from zmerge_jax.types import SimParams, SimState, VehicleControl
 from zmerge_jax.v2x import OBS_DIM
@@ -113,6 +113,31 @@ def step_envs(env: MergeEnv, keys: jax.Array, states: EnvState, actions: HybridA
     out = compaction.step_batch(full_one, tiers, sim.num_lanes, sim.large_share, states.sim.vehicles.active,
                                 params, params_batched, keys, states, actions)
     return out if reduce is None else (*out[0], out[1])
+
+
+def after_sim_step_on_view(env: MergeEnv, view_slots: int, key_channel: jax.Array, params: SimParams,
+                           state: EnvState, new_sim: SimState, events):
+    """``env.after_sim_step`` computed on the first ``view_slots`` slots, with its outputs on all slots: the same
+    results as on all slots when every vehicle of ``state`` and of ``new_sim`` is in those slots and the V2X
+    channel is lossless (``env.lossy_v2x`` False). Past the view: what ``after_sim_step`` gives slots that are
+    empty before and after the step (no observation, reward or neighbours; the channel's delivery), and
+    ``new_sim``'s own slots (the SUMO twin, which builds its snapshot itself). The road's float sums
+    (``env.road_sums``) are taken over all slots: over the view they round differently."""
+    if env.lossy_v2x:
+        raise ValueError("a lossy V2X channel draws its losses per slot: step it on all slots")
+    n = env.sim.num_slots
+    view_env = dataclasses.replace(env, sim=view_of(env.sim, view_slots))
+    obs, part, reward, done, terms = view_env.after_sim_step(
+        key_channel, params, _state_view(state, view_slots), compaction.state_view(new_sim, view_slots),
+        compaction.view(events, view_slots), road=road_sums(params, new_sim.vehicles, env.sim.num_lanes))
+    _, fresh = env.reset(None, params)
+    ch = part.channel  # the step's delivery reaches the slots past the view too (no losses)
+    received = jnp.where(ch.fresh[-1], ch.history[-1][None, :], state.channel.received)
+    put = compaction.put_back
+    next_state = put(fresh.replace(sim=new_sim, channel=ch.replace(received=received)), part.replace(sim=new_sim))
+    zeros = jnp.zeros((n,), reward.dtype)
+    return (put(jnp.zeros((n, OBS_DIM), jnp.float32), obs), next_state, put(zeros, reward),
+            put(jnp.zeros((n,), bool), done), {k: put(jnp.zeros((n,), v.dtype), v) for k, v in terms.items()})
 
 
 def _state_view(state: EnvState, k: int) -> EnvState:

@@ -122,16 +122,20 @@ class MergeEnv:
                                   state.neighbours[0])
         return control, min_gap, kind, invalid
 
-    def after_sim_step(self, key_channel: jax.Array, params: SimParams, state: EnvState, new_sim: SimState, events):
+    def after_sim_step(self, key_channel: jax.Array, params: SimParams, state: EnvState, new_sim: SimState, events,
+                       road=None):
         """Rewards, dones and the next observation once the simulator has moved from ``state.sim`` to ``new_sim``.
 
         The second half of ``step`` (before truncation); the SUMO twin calls it on its SUMO snapshots, whose
         slots must be those of ``state`` for the vehicles present in both. Returns
-        ``(obs, next_state, reward, done, reward_terms)``.
+        ``(obs, next_state, reward, done, reward_terms)``. ``road``: ``road_sums`` of ``new_sim``'s vehicles
+        when the caller has them (computed on all slots where this runs on a view, ``batching``: a float sum
+        over fewer slots may round differently).
         """
         agents = state.agents
         neighbours = neighbour_slots(self.sim.layout, new_sim.vehicles, new_sim.sorted_keys)
-        reward, terms = self._reward(params, new_sim, events, neighbours[0], neighbours[1])
+        reward, terms = self._reward(params, new_sim, events, neighbours[0], neighbours[1],
+                                     None if road is None else road[1])
         reward = jnp.where(agents, reward, 0.0)
         terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
         # An agent's episode ends when its vehicle exits or collides, or (baseline-3) leaves the zone where it acts.
@@ -139,7 +143,7 @@ class MergeEnv:
         done = agents & (events.exited | events.collided | left_region)
 
         new_veh = new_sim.vehicles
-        rsu = rsu_numbers(params, new_veh, self.sim.num_lanes)
+        rsu = rsu_numbers(params, new_veh, self.sim.num_lanes) if road is None else road[0]
         channel = state.channel.update(key_channel, params, rsu, new_sim.step, self.rsu_period_steps,
                                        events.inserted, self.lossy_v2x)
         obs = self.observe(params, new_sim, channel, neighbours)
@@ -168,8 +172,9 @@ class MergeEnv:
         )
         return obs_out, next_state, reward, done, info
 
-    def _reward(self, params: SimParams, sim_state: SimState, events, lead, foll):
-        """Rewards on the state after the step; ``lead``/``foll`` are its own-lane neighbours."""
+    def _reward(self, params: SimParams, sim_state: SimState, events, lead, foll, mean_speed=None):
+        """Rewards on the state after the step; ``lead``/``foll`` are its own-lane neighbours, ``mean_speed`` the
+        road's (``road_mean_speed``, computed here if None)."""
         veh = sim_state.vehicles
         d = params.driver
         li, fi = jnp.maximum(lead.slot, 0), jnp.maximum(foll.slot, 0)
@@ -177,9 +182,8 @@ class MergeEnv:
         follower_gap = veh.x - d.length - take(veh.x, fi)
         changed = events.lane_change != 0
         lateral = jnp.minimum(jnp.where(lead.exists, leader_gap, jnp.inf), jnp.where(foll.exists, follower_gap, jnp.inf))
-        n_active = jnp.sum(veh.active)
-        mean_speed = jnp.where(n_active > 0, jnp.sum(jnp.where(veh.active, veh.v, 0.0)) / jnp.maximum(n_active, 1),
-                               params.road.speed_limit)
+        if mean_speed is None:
+            mean_speed = road_mean_speed(params, veh)
         q_acc, q_pre, _ = queue_lengths(params, veh, self.sim.num_lanes)
         inputs = RewardInputs(
             v=veh.v, accel=veh.accel, x=veh.x, lane=veh.lane, collided=events.collided, changed_lane=changed,
@@ -187,3 +191,15 @@ class MergeEnv:
             lateral_gap=jnp.where(changed, lateral, jnp.inf), mean_speed=mean_speed,
             queue_premerge=q_pre.astype(jnp.float32), queue_accel=q_acc.astype(jnp.float32))
         return compute_reward(params.reward, params.road, inputs)
+
+
+def road_mean_speed(params: SimParams, veh: VehicleState):
+    """() mean speed of the vehicles on the road (the speed limit on an empty road)."""
+    n_active = jnp.sum(veh.active)
+    return jnp.where(n_active > 0, jnp.sum(jnp.where(veh.active, veh.v, 0.0)) / jnp.maximum(n_active, 1),
+                     params.road.speed_limit)
+
+
+def road_sums(params: SimParams, veh: VehicleState, num_lanes: int):
+    """The float sums over the road that ``after_sim_step`` uses: ``(RSU numbers (8,), road_mean_speed)``."""
+    return rsu_numbers(params, veh, num_lanes), road_mean_speed(params, veh)

@@ -28,6 +28,8 @@ Each step:
    insertion backlog (SUMO's pending vehicles per lane: loaded in, departed out), then
    ``MergeEnv.after_sim_step`` (the same rewards, dones, V2X channel and observation) and
    ``rollout.env_step_metrics`` (the same per-step metrics as the fast simulator's, the agents' sums included).
+   Where every vehicle before and after the step is in the first 32 or 48 slots (``batching.view_tiers``),
+   the sort and ``after_sim_step`` run on those (``batching.after_sim_step_on_view``: the same results).
 
 Per step there are two compiled calls (the action's profiling and decoding with the check of the action's
 kinds, or, with ``decider``, the policy and these as one program; then everything after SUMO's step) and a

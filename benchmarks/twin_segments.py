@@ -9,6 +9,8 @@ outputs are ready), plus what is left of ``advance`` (packing its inputs, the in
 ``--warmup`` steps (compiles) are left out; p50 and mean per segment over the rest, by the clock chosen
 (``--clock process``: the process's CPU clock, less exposed to other load).
 
+The process runs on one core (``--core``, as a ``zmerge sumo-eval`` worker; ``-1``: unpinned).
+
     python benchmarks/twin_segments.py [--duration 120] [--pr 0.6] [--policy rule] [--clock wall|process]
 """
 from __future__ import annotations
@@ -19,14 +21,12 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sumo_validate.evaluate import EvalSpec, resolve, step_keys  # noqa: E402
-from sumo_validate.env import SumoMergeEnv  # noqa: E402
+from sumo_validate.evaluate import EvalSpec, pin_to_core, resolve, step_keys  # noqa: E402  (no JAX yet)
 
 SEED = 1  # a development seed (docs/seeds.md)
 SEGMENTS = ("decision", "act", "apply", "simulation_step", "read", "after", "rest_of_advance", "step")
@@ -42,8 +42,14 @@ def main() -> int:
     parser.add_argument("--clock", choices=("wall", "process"), default="wall")
     parser.add_argument("--set", action="append", default=[], help="further config overrides")
     parser.add_argument("--separate-act", action="store_true", help="the policy and the profiling as two calls")
+    parser.add_argument("--core", type=int, default=0, help="the core to run on, as a sumo-eval worker (-1: any)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    if args.core >= 0:
+        pin_to_core(args.core)  # before JAX starts
+    import jax
+
+    from sumo_validate.env import SumoMergeEnv
     clock = time.perf_counter if args.clock == "wall" else time.process_time
 
     spec = EvalSpec(config=args.config, overrides=(f"traffic.penetration_rate={args.pr}", *args.set),

@@ -150,7 +150,7 @@ class SumoMergeEnv:
         self._running = False
         self._packing: Packing | None = None  # of the EnvState, set by the first reset
         self._packed: tuple | None = None     # the current EnvState, packed
-        self._outcome_packing: Packing | None = None  # of the step's (reward, done, reward terms), set while tracing
+        self._outcome_packing: Packing | None = None  # of the step's (reward, done, terms, events), set while tracing
         self._outcome: tuple | None = None    # the last step's, packed
         self._state: EnvState | None = None   # the same unpacked, once asked for
 
@@ -176,9 +176,9 @@ class SumoMergeEnv:
         """The ``SimState`` after SUMO's step and its ``StepEvents``, from what was read (``read``: the slot arrays
         ``FLOAT_FIELDS``, ``BOOL_FIELDS``, ``EVENT_FLAGS`` and ``lane``; ``arrivals`` and ``departed`` (L,) per
         entry lane) and the snapshot before (``prev``), with ``Simulator.step``'s accounting
-        (``zmerge_jax.accounting``, ``Counters.add``; module docstring, step 3): lane changes and stops of the
-        vehicles that stayed; a slot filled in this step
-        starts from zero, with the next vehicle ids in slot order; the backlog = loaded in, departed out."""
+        (``zmerge_jax.accounting``, ``Counters.add``; module docstring, step 4): lane changes and stops of the
+        vehicles that stayed; a slot filled in this step starts from zero, with the next vehicle ids in slot
+        order; the backlog = loaded in, departed out."""
         pv, inserted, collided = prev.vehicles, read["inserted"], read["collided"]
         lane, x, v = read["lane"], read["x"], read["v"]
         stayed = read["active"] & ~inserted
@@ -444,7 +444,8 @@ class SumoMergeEnv:
             exited[slot] = not collided[slot]
             self._vid[slot] = None
             self._controlled[slot] = self._speed_set[slot] = False
-        free, prev_v, in_use = ~a["active"], a["v"].copy(), a["active"].copy()  # a slot freed in this step is not reused before the next
+        # a slot freed in this step is not reused before the next
+        free, prev_v, in_use = ~a["active"], a["v"].copy(), a["active"].copy()
         a["active"] &= ~(exited | collided)
 
         inserted = np.zeros(n, bool)

@@ -53,11 +53,12 @@ def test_sumo_eval_rule_policy_end_to_end(tmp_path, cache, capsys):
 
 
 def test_a_seed_whose_process_dies_or_raises_mid_run_is_reported_and_the_others_are_kept(tmp_path, cache):
-    """Seed 2's worker is SIGKILLed once it has reported 100 of its 200 steps (in the middle of its run, not at
-    start); a worker whose road overflows its 8 slots raises the twin's error some steps into its run. Each
-    failure is reported with its cause, and the other seeds' results are kept."""
+    """Seed 2's worker is SIGKILLed once it has reported 100 of its 1,000 steps (in the middle of its run, not at
+    start: the rest takes longer than the parent's poll, ``POLL_S``, at about 1 ms a step); a worker whose road
+    overflows its 8 slots raises the twin's error some steps into its run. Each failure is reported with its
+    cause, and the other seeds' results are kept."""
     from sumo_validate.evaluate import PROGRESS_EVERY
-    spec = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=64",), policy="keep", duration=20.0,
+    spec = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=64",), policy="keep", duration=100.0,
                     settings=SumoSettings(cache_dir=cache))
     killed, reported = [], {}
 
@@ -70,7 +71,7 @@ def test_a_seed_whose_process_dies_or_raises_mid_run_is_reported_and_the_others_
 
     results = run_seeds(spec, [1, 2], tmp_path / "killed", workers=2, show_progress=False,
                         on_progress=kill_seed_2_mid_run)
-    assert killed == [PROGRESS_EVERY] and PROGRESS_EVERY < 200  # killed half-way through its 200 steps
+    assert killed == [PROGRESS_EVERY] and PROGRESS_EVERY < 1000  # killed early in its 1,000 steps
     assert results["finished"] == [1] and list(results["failed"]) == [2]
     assert "died" in results["failed"][2] and "-9" in results["failed"][2]
     on_disk = json.loads((tmp_path / "killed" / "results.json").read_text())

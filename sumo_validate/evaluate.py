@@ -31,6 +31,7 @@ import math
 import multiprocessing
 import os
 import queue
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -293,38 +294,62 @@ def _drain(channel, on_progress) -> None:
         pass
 
 
+_cores_lock = threading.Lock()
+_cores_in_use: dict = {}  # core index -> this process's running workers on it (run_seeds may run in threads)
+
+
+def _take_core() -> int:
+    """The core index (``pin_to_core``) for a new worker: the one with the fewest of this process's workers, so
+    that each running worker has a core of its own while there are as many cores (also across ``run_seeds``
+    calls in threads, as ``zmerge reproduce`` makes them)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    with _cores_lock:
+        core = min(range(cores), key=lambda c: (_cores_in_use.get(c, 0), c))
+        _cores_in_use[core] = _cores_in_use.get(core, 0) + 1
+        return core
+
+
+def _give_core(core: int) -> None:
+    with _cores_lock:
+        _cores_in_use[core] -= 1
+
+
 def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> None:
     """Each worker reports progress on a queue of its own: a worker killed while it writes (holding the queue's
     lock) can then only break its own channel, never block the others (a shared queue did: the surviving
     worker hung at exit, waiting for the lock its killed neighbour held)."""
     ctx = multiprocessing.get_context("spawn")  # no fork after JAX has started; one libsumo per process
     waiting, running, channels, cores = list(seeds), {}, {}, {}
-    while waiting or running:
-        while waiting and len(running) < workers:
-            seed = waiting.pop(0)
-            channels[seed] = ctx.Queue()
-            # each running worker on a core of its own (pin_to_core), while there are as many cores
-            cores[seed] = min(range(len(running) + 1), key=lambda c: (list(cores.values()).count(c), c))
-            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed], cores[seed]), daemon=True,
-                               name=f"{WORKER_NAME}{seed}")
-            proc.start()
-            running[seed] = proc
-        time.sleep(POLL_S)
-        for seed, proc in list(running.items()):
-            _drain(channels[seed], on_progress)
-            if proc.exitcode is None:
-                continue
-            if proc.exitcode == 0:
-                _drain(channels[seed], on_progress)  # what it wrote just before it ended
-            proc.join()
-            del running[seed], cores[seed]
-            channels.pop(seed).close()
-            result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
-            if proc.exitcode == 0 and result_file.is_file():
-                on_done(seed, json.loads(result_file.read_text()), None)
-            else:
-                error = (error_file.read_text().strip().splitlines() or ["?"])[-1] if error_file.is_file() else None
-                on_done(seed, None, error or f"the worker process died (exit code {proc.exitcode})")
+    try:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                seed = waiting.pop(0)
+                channels[seed] = ctx.Queue()
+                cores[seed] = _take_core()
+                proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed], cores[seed]),
+                                   daemon=True, name=f"{WORKER_NAME}{seed}")
+                proc.start()
+                running[seed] = proc
+            time.sleep(POLL_S)
+            for seed, proc in list(running.items()):
+                _drain(channels[seed], on_progress)
+                if proc.exitcode is None:
+                    continue
+                if proc.exitcode == 0:
+                    _drain(channels[seed], on_progress)  # what it wrote just before it ended
+                proc.join()
+                del running[seed]
+                _give_core(cores.pop(seed))
+                channels.pop(seed).close()
+                result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
+                if proc.exitcode == 0 and result_file.is_file():
+                    on_done(seed, json.loads(result_file.read_text()), None)
+                else:
+                    error = (error_file.read_text().strip().splitlines() or ["?"])[-1] if error_file.is_file() else None
+                    on_done(seed, None, error or f"the worker process died (exit code {proc.exitcode})")
+    finally:
+        for core in cores.values():  # workers left running (an interrupt): their cores are free again
+            _give_core(core)
 
 
 def _ray_task(spec: EvalSpec, seed: int, out: str) -> dict:

@@ -173,3 +173,17 @@ def test_a_seed_process_is_pinned_to_one_core_only_before_jax_starts():
     core = allowed[1 % len(allowed)]
     assert out[0] == f"{core} [{core}]"   # the second core it may use, and only that one
     assert out[1] == "None"               # JAX's threads exist: nothing is pinned
+
+
+def test_concurrent_workers_get_cores_of_their_own_also_across_run_seeds_calls():
+    from sumo_validate.evaluate import _give_core, _take_core
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    taken = [_take_core() for _ in range(cores + 1)]  # e.g. zmerge reproduce's unit threads, one worker each
+    try:
+        assert sorted(taken[:cores]) == list(range(cores)) and taken[cores] == 0  # then shared, lowest first
+    finally:
+        for core in taken:
+            _give_core(core)
+    assert _take_core() == 0
+    _give_core(0)

@@ -83,6 +83,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="parallel processes (default: min(seeds, CPU cores))")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local processes, or Ray tasks (needs ray; uses RAY_ADDRESS when set)")
+    p.add_argument("--no-pin-cpu", action="store_true",
+                   help="do not run each local worker on a core of its own (SumoSettings.pin_cpu; for a busy machine)")
     p.add_argument("--cache-dir", default=None, help="where built SUMO scenarios are kept "
                                                      "(default: $ZMERGE_SUMO_CACHE or ~/.cache/zmerge/sumo)")
     p.add_argument("--out", type=Path, default=Path(DEFAULT_OUT), help="output directory (default: %(default)s)")
@@ -117,7 +119,7 @@ def main(args) -> int:
             raise EvalError("--config is for reference policies; a checkpoint carries its own config "
                             "(change settings with --set)")
         overrides = tuple(args.overrides) + ((f"traffic.penetration_rate={args.pr}",) if args.pr is not None else ())
-        settings = SumoSettings(cache_dir=args.cache_dir) if args.cache_dir else SumoSettings()
+        settings = SumoSettings(cache_dir=args.cache_dir or "", pin_cpu=not args.no_pin_cpu)
         spec = EvalSpec(config=None if args.checkpoint else (args.config or DEFAULT_CONFIG), overrides=overrides,
                         policy=None if args.checkpoint else (args.policy or "rule"), checkpoint=args.checkpoint,
                         duration=args.duration, settings=settings)

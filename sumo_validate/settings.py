@@ -14,6 +14,7 @@ SUMO_EXTRA_HINT = "install the SUMO extra: pip install -e '.[sumo]' (eclipse-sum
 CACHE_ENV = "ZMERGE_SUMO_CACHE"
 COLLISION_ACTIONS = ("remove", "teleport", "warn", "none")
 DEPART_SPEEDS = ("max", "desired", "speedLimit", "avg", "last", "random")
+PLACEMENT_FIELDS = ("pin_cpu",)  # how a run is placed on the machine: no result depends on them
 
 
 class SumoNotAvailable(ImportError):
@@ -65,9 +66,13 @@ class SumoSettings:
     def cache_path(self) -> Path:
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
+    def result_fields(self) -> dict:
+        """Every setting but ``PLACEMENT_FIELDS`` (e.g. for a hash of what a result depends on)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in PLACEMENT_FIELDS}
+
     def scenario_fields(self) -> dict:
         """The settings that change the built files (everything but where they are kept and how a run is placed)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in ("cache_dir", "pin_cpu")}
+        return {k: v for k, v in self.result_fields().items() if k != "cache_dir"}
 
 
 def import_sumo():

@@ -274,7 +274,7 @@ def make_units(plan: Plan) -> list[Unit]:
                     spec = EvalSpec(checkpoint=str(tu.dir(plan.out)), policy=None, overrides=overrides,
                                     duration=plan.duration, settings=settings, trace=trace and k == 0)
                     key = _hash(dict(v=UNIT_VERSION, kind="sumo", train=tu.key, overrides=overrides, seed=seed,
-                                     duration=plan.duration, trace=spec.trace, settings=dataclasses.asdict(settings)))
+                                     duration=plan.duration, trace=spec.trace, settings=settings.result_fields()))
                     units.append(Unit("sumo", f"{method}-s{k}-pr{_pr_text(pr)}-seed{seed}-{key}", key, method,
                                       train_seed=k, pr=pr, sumo_seed=seed, spec=spec, depends=tu.name, trace=spec.trace))
             for ref in REFERENCES:
@@ -283,7 +283,7 @@ def make_units(plan: Plan) -> list[Unit]:
                 spec = EvalSpec(config=plan.config, overrides=overrides, policy="keep" if ref == "hv" else ref,
                                 duration=plan.duration, settings=settings, trace=trace and ref == "hv")
                 key = _hash(dict(v=UNIT_VERSION, kind="sumo", config=to_dict(cfg), policy=spec.policy, seed=seed,
-                                 duration=plan.duration, trace=spec.trace, settings=dataclasses.asdict(settings)))
+                                 duration=plan.duration, trace=spec.trace, settings=settings.result_fields()))
                 units.append(Unit("sumo", f"{ref}-pr{_pr_text(pr)}-seed{seed}-{key}", key, ref, pr=pr, sumo_seed=seed,
                                   spec=spec, trace=spec.trace))
     return units

@@ -5,8 +5,9 @@
 ``zmerge_jax.agents.reference`` or a checkpoint's, through ``zmerge_jax.policy.load_policy``)
 and returns the summary of ``zmerge_jax.metrics.summarize`` and ``summarize_agents`` (rewards, the
 profiler's replacements) on the fast simulator's per-step rows (``rollout.env_step_metrics``), plus
-latencies: *decision* = the policy's forward pass for all agents of the step (jitted, until its result is
-ready), *closed-loop step* = everything of one step (policy, profiler and decoding, libsumo control,
+latencies: *decision* = the policy's forward pass for all agents of the step with the profiler and the
+decoding of its actions (one compiled call, ``SumoMergeEnv.decider``, until its result is ready),
+*closed-loop step* = everything of one step (policy, profiler and decoding, libsumo control,
 ``simulationStep``, reading SUMO back, reward, observation and metrics). The first step is left out of
 the latencies (it compiles).
 
@@ -16,7 +17,8 @@ summary) and every vehicle's trajectory (``seed_<n>_trajectory.npz``: x, v, lane
 for the sim-to-sim comparison (``sumo_validate.sweeps``).
 
 ``run_seeds`` runs seeds in separate processes (``spawn``; libsumo is one SUMO per process), at most
-``workers`` at a time, or as Ray tasks (``backend="ray"``). Each finished seed writes
+``workers`` at a time, each on a CPU core of its own (``pin_to_core``, ``SumoSettings.pin_cpu``), or as Ray
+tasks (``backend="ray"``, not pinned). Each finished seed writes
 ``seed_<n>.json`` and ``seed_<n>_series.csv`` at once; ``results.json`` (per-seed summaries, mean and
 std over the finished seeds, failures) is rewritten whenever a seed finishes. A seed that raises or whose
 process dies is reported with its error; the others go on.
@@ -29,6 +31,7 @@ import math
 import multiprocessing
 import os
 import queue
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -116,12 +119,40 @@ def step_keys(key, num_steps: int) -> np.ndarray:
     return np.asarray(jax.jit(lambda k: jax.lax.scan(body, k, None, length=num_steps)[1])(key))
 
 
-def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
+def pin_to_core(core: int = 0) -> int | None:
+    """Run this process on one CPU core (the ``core``-th it may use, modulo their number), if JAX has not started in
+    it.
+
+    A seed's process makes three small compiled calls per step; XLA's CPU runtime hands their work to a pool of
+    threads, one per core the process may use, and on this 2-core machine moving it between the cores cost more
+    than it saved (the closed-loop step, BENCHMARKS.md 2026-12-16 twin13). Pinned before JAX starts, the pools
+    are sized for one core. Where JAX's backend has started (e.g. a test process) this would pin the calling thread
+    only, so it does nothing. Returns the core, or None. The results are the same either way."""
+    import sys
+
+    if not hasattr(os, "sched_setaffinity") or ("jax" in sys.modules and _jax_started()):
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    core = allowed[core % len(allowed)]
+    os.sched_setaffinity(0, {core})
+    return core
+
+
+def _jax_started() -> bool:
+    from jax._src import xla_bridge  # no public API tells whether the backend (and its threads) exists yet
+
+    return getattr(xla_bridge, "backends_are_initialized", lambda: True)()
+
+
+def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None, core: int | None = None) -> dict:
     """One closed-loop SUMO run; returns ``{"seed", "summary", "series"}`` (series: name -> (T,) array).
 
     ``progress`` (optional): a queue that receives ``(seed, steps done since the last message)``.
     ``observer`` (optional): called after each step with ``(state before the step, action, info)``.
+    ``core`` (a local worker's, with ``spec.settings.pin_cpu``): the process runs on that core (``pin_to_core``).
     """
+    if core is not None and spec.settings.pin_cpu:
+        pin_to_core(core)
     import jax
 
     from zmerge_jax.metrics import merge_stats, summarize, summarize_agents, traffic_summary
@@ -133,8 +164,9 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
     with SumoMergeEnv(cfg, spec.settings, spec.duration) as twin:
         params = twin.params
         obs, _ = twin.reset(seed)
-        # the policy and the trace read the state packed (SumoMergeEnv.on_state); the observer gets it unpacked
-        decide = twin.on_state(lambda state, key, obs_, p: policy(key, obs_, state, p))
+        # the policy (with the profiling and decoding of its action: SumoMergeEnv.decider) and the trace read the
+        # state packed; the observer gets it unpacked
+        decide = twin.decider(policy)
         trace_fn = twin.on_state(lambda state, p, events: (merge_stats(p, state.sim, events), (
             state.sim.vehicles.x, state.sim.vehicles.v, state.sim.vehicles.lane, state.sim.vehicles.active)))
         keys = step_keys(jax.random.PRNGKey(seed), twin.num_steps)
@@ -144,25 +176,25 @@ def run_seed(spec: EvalSpec, seed: int, progress=None, observer=None) -> dict:
             if observer is not None:
                 state_before, ids_before = twin.state, twin.vehicle_ids
             t0 = time.perf_counter()
-            action = jax.block_until_ready(decide(twin.packed_state, key_policy, obs, params))
+            decision = jax.block_until_ready(decide(twin.packed_state, key_policy, obs))
             t1 = time.perf_counter()
-            obs, info = twin.advance(key_step, action)
-            rows.append(info["metrics"])  # rollout.env_step_metrics, as floats
+            obs, info = twin.advance(key_step, decision)
             t2 = time.perf_counter()
+            rows.append(info["metrics_row"])  # rollout.env_step_metrics, on the device until the run ends
             if spec.trace:
-                merge, vehicles = jax.device_get(trace_fn(twin.packed_state, params, info["events"]))
+                merge, vehicles = jax.device_get(trace_fn(twin.packed_state, params, twin.events()))
                 merges.append(merge)
                 traj.append(vehicles)
             if observer is not None:
-                info.update(reward_terms=twin.outcome()[2], sim_state=twin.state.sim,
-                            vehicle_ids=ids_before)  # as SumoMergeEnv.step's info
-                observer(state_before, action, info)
+                info.update(reward_terms=twin.outcome()[2], sim_state=twin.state.sim, vehicle_ids=ids_before,
+                            events=twin.events(), metrics=twin.metrics(info["metrics_row"]))  # as step's info
+                observer(state_before, decision.action, info)
             decision_s.append(t1 - t0)
             step_s.append(t2 - t0)
             if progress is not None and (t + 1) % PROGRESS_EVERY == 0:
                 progress.put((seed, PROGRESS_EVERY))
         teleports = twin.teleports
-    series = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+        series = twin.metrics(np.stack(jax.device_get(rows)).astype(np.float64))
     series["decision_ms"] = np.array(decision_s) * MS
     series["step_ms"] = np.array(step_s) * MS
     # the series carry every counter's per-step increase (``count_*``), as the fast simulator's do
@@ -245,9 +277,9 @@ def write_results(out: Path, spec: EvalSpec, seeds: list, summaries: dict, failu
 # --------------------------------------------------------------------------------------------------
 # Running seeds
 # --------------------------------------------------------------------------------------------------
-def _worker(spec: EvalSpec, seed: int, out: str, progress) -> None:
+def _worker(spec: EvalSpec, seed: int, out: str, progress, core: int) -> None:
     try:
-        write_seed(Path(out), run_seed(spec, seed, progress))
+        write_seed(Path(out), run_seed(spec, seed, progress, core=core))
     except BaseException:
         _atomic_write(Path(out) / f"seed_{seed}.error.txt", traceback.format_exc())
         raise
@@ -262,36 +294,62 @@ def _drain(channel, on_progress) -> None:
         pass
 
 
+_cores_lock = threading.Lock()
+_cores_in_use: dict = {}  # core index -> this process's running workers on it (run_seeds may run in threads)
+
+
+def _take_core() -> int:
+    """The core index (``pin_to_core``) for a new worker: the one with the fewest of this process's workers, so
+    that each running worker has a core of its own while there are as many cores (also across ``run_seeds``
+    calls in threads, as ``zmerge reproduce`` makes them)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    with _cores_lock:
+        core = min(range(cores), key=lambda c: (_cores_in_use.get(c, 0), c))
+        _cores_in_use[core] = _cores_in_use.get(core, 0) + 1
+        return core
+
+
+def _give_core(core: int) -> None:
+    with _cores_lock:
+        _cores_in_use[core] -= 1
+
+
 def _run_local(spec, seeds, out: Path, workers: int, on_progress, on_done) -> None:
     """Each worker reports progress on a queue of its own: a worker killed while it writes (holding the queue's
     lock) can then only break its own channel, never block the others (a shared queue did: the surviving
     worker hung at exit, waiting for the lock its killed neighbour held)."""
     ctx = multiprocessing.get_context("spawn")  # no fork after JAX has started; one libsumo per process
-    waiting, running, channels = list(seeds), {}, {}
-    while waiting or running:
-        while waiting and len(running) < workers:
-            seed = waiting.pop(0)
-            channels[seed] = ctx.Queue()
-            proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed]), daemon=True,
-                               name=f"{WORKER_NAME}{seed}")
-            proc.start()
-            running[seed] = proc
-        time.sleep(POLL_S)
-        for seed, proc in list(running.items()):
-            _drain(channels[seed], on_progress)
-            if proc.exitcode is None:
-                continue
-            if proc.exitcode == 0:
-                _drain(channels[seed], on_progress)  # what it wrote just before it ended
-            proc.join()
-            del running[seed]
-            channels.pop(seed).close()
-            result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
-            if proc.exitcode == 0 and result_file.is_file():
-                on_done(seed, json.loads(result_file.read_text()), None)
-            else:
-                error = (error_file.read_text().strip().splitlines() or ["?"])[-1] if error_file.is_file() else None
-                on_done(seed, None, error or f"the worker process died (exit code {proc.exitcode})")
+    waiting, running, channels, cores = list(seeds), {}, {}, {}
+    try:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                seed = waiting.pop(0)
+                channels[seed] = ctx.Queue()
+                cores[seed] = _take_core()
+                proc = ctx.Process(target=_worker, args=(spec, seed, str(out), channels[seed], cores[seed]),
+                                   daemon=True, name=f"{WORKER_NAME}{seed}")
+                proc.start()
+                running[seed] = proc
+            time.sleep(POLL_S)
+            for seed, proc in list(running.items()):
+                _drain(channels[seed], on_progress)
+                if proc.exitcode is None:
+                    continue
+                if proc.exitcode == 0:
+                    _drain(channels[seed], on_progress)  # what it wrote just before it ended
+                proc.join()
+                del running[seed]
+                _give_core(cores.pop(seed))
+                channels.pop(seed).close()
+                result_file, error_file = out / f"seed_{seed}.json", out / f"seed_{seed}.error.txt"
+                if proc.exitcode == 0 and result_file.is_file():
+                    on_done(seed, json.loads(result_file.read_text()), None)
+                else:
+                    error = (error_file.read_text().strip().splitlines() or ["?"])[-1] if error_file.is_file() else None
+                    on_done(seed, None, error or f"the worker process died (exit code {proc.exitcode})")
+    finally:
+        for core in cores.values():  # workers left running (an interrupt): their cores are free again
+            _give_core(core)
 
 
 def _ray_task(spec: EvalSpec, seed: int, out: str) -> dict:

@@ -53,11 +53,12 @@ def test_sumo_eval_rule_policy_end_to_end(tmp_path, cache, capsys):
 
 
 def test_a_seed_whose_process_dies_or_raises_mid_run_is_reported_and_the_others_are_kept(tmp_path, cache):
-    """Seed 2's worker is SIGKILLed once it has reported 100 of its 200 steps (in the middle of its run, not at
-    start); a worker whose road overflows its 8 slots raises the twin's error some steps into its run. Each
-    failure is reported with its cause, and the other seeds' results are kept."""
+    """Seed 2's worker is SIGKILLed once it has reported 100 of its 1,000 steps (in the middle of its run, not at
+    start: the rest takes longer than the parent's poll, ``POLL_S``, at about 1 ms a step); a worker whose road
+    overflows its 8 slots raises the twin's error some steps into its run. Each failure is reported with its
+    cause, and the other seeds' results are kept."""
     from sumo_validate.evaluate import PROGRESS_EVERY
-    spec = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=64",), policy="keep", duration=20.0,
+    spec = EvalSpec(config=str(DEFAULT_CONFIG), overrides=("traffic.max_vehicles=64",), policy="keep", duration=100.0,
                     settings=SumoSettings(cache_dir=cache))
     killed, reported = [], {}
 
@@ -70,7 +71,7 @@ def test_a_seed_whose_process_dies_or_raises_mid_run_is_reported_and_the_others_
 
     results = run_seeds(spec, [1, 2], tmp_path / "killed", workers=2, show_progress=False,
                         on_progress=kill_seed_2_mid_run)
-    assert killed == [PROGRESS_EVERY] and PROGRESS_EVERY < 200  # killed half-way through its 200 steps
+    assert killed == [PROGRESS_EVERY] and PROGRESS_EVERY < 1000  # killed early in its 1,000 steps
     assert results["finished"] == [1] and list(results["failed"]) == [2]
     assert "died" in results["failed"][2] and "-9" in results["failed"][2]
     on_disk = json.loads((tmp_path / "killed" / "results.json").read_text())
@@ -147,3 +148,42 @@ def test_ray_backend_without_ray_says_what_to_install(tmp_path, cache, capsys):
     rc = main(["sumo-eval", "--policy", "keep", "--config", str(DEFAULT_CONFIG), "--seeds", "1", "--duration", "1",
                "--backend", "ray", "--cache-dir", cache, "--out", str(tmp_path / "o"), *SMALL])
     assert rc == 2 and "pip install -e '.[ray]'" in capsys.readouterr().err
+
+
+PIN_CHILD = """
+import os, sys
+import sumo_validate.evaluate as ev
+core = ev.pin_to_core(int(sys.argv[1]))
+print(core, sorted(os.sched_getaffinity(0)))
+import jax
+jax.numpy.ones(1).block_until_ready()
+os.sched_setaffinity(0, set(range(os.cpu_count())))
+print(ev.pin_to_core(0))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this platform")
+def test_a_seed_process_is_pinned_to_one_core_only_before_jax_starts():
+    import subprocess
+    import sys
+
+    allowed = sorted(os.sched_getaffinity(0))
+    out = subprocess.run([sys.executable, "-c", PIN_CHILD, "1"], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout.split("\n")
+    core = allowed[1 % len(allowed)]
+    assert out[0] == f"{core} [{core}]"   # the second core it may use, and only that one
+    assert out[1] == "None"               # JAX's threads exist: nothing is pinned
+
+
+def test_concurrent_workers_get_cores_of_their_own_also_across_run_seeds_calls():
+    from sumo_validate.evaluate import _give_core, _take_core
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    taken = [_take_core() for _ in range(cores + 1)]  # e.g. zmerge reproduce's unit threads, one worker each
+    try:
+        assert sorted(taken[:cores]) == list(range(cores)) and taken[cores] == 0  # then shared, lowest first
+    finally:
+        for core in taken:
+            _give_core(core)
+    assert _take_core() == 0
+    _give_core(0)

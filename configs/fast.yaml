@@ -9,6 +9,7 @@ agent:
   multi_pass: false
   shield: true
   mask_infeasible: true     # lane changes the profiler would refuse are never chosen (docs/results.md, Ablation)
+  accel_max: 2.0            # accelerate's upper bound, below metrics.acceptable_accel (docs/results.md, Ablation: comfort)
 train:
   num_envs: 32
   max_agent_share: 0.12

@@ -53,6 +53,10 @@ def test_ship_copies_what_loading_needs_and_writes_the_card(run_dir, tmp_path):
     assert cell["metrics"]["ramp_success_rate_pct"]["std"] == pytest.approx(4.242640687)
     readme = (policies / "README.md").read_text()
     assert readme == format_readme(cards(policies)) and "| 0.6 | 5001-5002 | 600 | 93.0 ± 4.2 |" in readme
+    assert card["accel_thresholds"] == [1.47, 2.12] and "AV |a|>2.12 % (past warm-up)" in readme
+    other_thresholds = dict(cards(policies)[0], accel_thresholds=[1.3, 2.0])  # the labels are the card's numbers
+    assert "AV |a|>2 % (past warm-up)" in format_readme([other_thresholds]) and "2.12" not in format_readme(
+        [other_thresholds])
 
     # scores of the shipped copy are its own; scores of another policy are refused before anything is written
     again = sumo_folder(tmp_path / "sumo_copy", dest, [(5003, 80.0)])

@@ -163,17 +163,13 @@ COMPARISON_ROWS = (
 )
 
 
-def _accel_labels(thresholds) -> dict:
-    """``{comfort}``/``{acceptable}`` of the labels: ``metrics.comfort_accel`` and ``metrics.acceptable_accel``."""
-    comfort, acceptable = thresholds
-    return dict(comfort=f"{comfort:g}", acceptable=f"{acceptable:g}")
-
-
 def format_comparison(results: dict, title: str, thresholds: tuple[float, float]) -> str:
     """A table of the metrics of docs/metrics.md, one column per policy; ``thresholds`` are the run's
     (``metrics.comfort_accel``, ``metrics.acceptable_accel``), m/s^2."""
+    from zmerge_jax.metrics import accel_labels
+
     names = list(results)
-    rows = [(label.format(**_accel_labels(thresholds)), key, fmt) for label, key, fmt in COMPARISON_ROWS]
+    rows = [(label.format(**accel_labels(thresholds)), key, fmt) for label, key, fmt in COMPARISON_ROWS]
     width = max(len(r[0]) for r in rows)
     lines = [title, f"{'':<{width}}  " + "  ".join(f"{n:>10}" for n in names)]
     for label, key, fmt in rows:
@@ -187,7 +183,7 @@ def cmd_simulate(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from zmerge_jax.metrics import summarize, summarize_agents
+    from zmerge_jax.metrics import accel_thresholds, summarize, summarize_agents
     from zmerge_jax.rollout import ChunkedRollout
     from zmerge_jax.simulator import Simulator
 
@@ -230,7 +226,7 @@ def cmd_simulate(args) -> int:
     summary["config"] = str(args.config)
     summary["overrides"] = overrides
     summary["policy"] = args.policy
-    summary["accel_thresholds"] = (cfg.metrics.comfort_accel, cfg.metrics.acceptable_accel)
+    summary["accel_thresholds"] = accel_thresholds(cfg.metrics)
     summary["method"] = cfg.env.method if args.policy else None
     if args.policy is not None:
         summary.update(summarize_agents(series))
@@ -252,6 +248,8 @@ def cmd_simulate(args) -> int:
 
 
 def format_summary(summary: dict) -> str:
+    from zmerge_jax.metrics import accel_labels
+
     rows = [
         ("environments x steps", f"{summary['envs']} x {summary['steps']} ({summary['simulated_hours']:.1f} h simulated)"),
         ("vehicles on the segment", f"{summary['mean_vehicles_on_road']:.1f} (mean per env)"),
@@ -268,11 +266,11 @@ def format_summary(summary: dict) -> str:
         ("inflow / outflow", f"{summary['inflow_veh_per_h']:.0f} / {summary['outflow_veh_per_h']:.0f} veh/h per env"),
         ("insertion backlog (end)", f"{summary['backlog_final_mean']:.1f} vehicles per env"),
         ("slot-starved insertions", f"{summary['slot_starved']:.0f} (every vehicle slot taken; 0 expected)"),
-        ("|a| mean; > {comfort}; > {acceptable}".format(**_accel_labels(summary["accel_thresholds"])),
+        ("|a| mean; > {comfort}; > {acceptable}".format(**accel_labels(summary["accel_thresholds"])),
          f"{summary['mean_abs_accel_mps2']:.2f} m/s^2; {summary['share_above_comfort_pct']:.1f} %; "
                                      f"{summary['share_above_acceptable_pct']:.1f} %"),
         ("|jerk| mean", f"{summary['mean_abs_jerk_mps3']:.2f} m/s^3"),
-        ("AVs past warm-up: > {comfort}; > {acceptable}; |jerk|".format(**_accel_labels(summary["accel_thresholds"])),
+        ("AVs past warm-up: > {comfort}; > {acceptable}; |jerk|".format(**accel_labels(summary["accel_thresholds"])),
          f"{summary['av_past_warmup_share_above_comfort_pct']:.1f} %; "
          f"{summary['av_past_warmup_share_above_acceptable_pct']:.1f} %; {summary['av_past_warmup_mean_abs_jerk_mps3']:.2f} m/s^3"),
         ("lane changes per vehicle", f"{summary['lane_changes_per_veh']:.3f}"),

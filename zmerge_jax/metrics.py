@@ -120,6 +120,18 @@ def comfort_summary(s: dict, prefix: str) -> dict:
             prefix + "mean_abs_jerk_mps3": _ratio(s[prefix + "jerk_sum"].sum(), s[prefix + "jerk_count"].sum())}
 
 
+def accel_thresholds(metrics) -> tuple[float, float]:
+    """(``comfort_accel``, ``acceptable_accel``) m/s^2 of a ``metrics`` config section: the comfort thresholds."""
+    return float(metrics.comfort_accel), float(metrics.acceptable_accel)
+
+
+def accel_labels(thresholds) -> dict:
+    """``{comfort}``/``{acceptable}`` of a label template, from ``accel_thresholds`` (the one source of the
+    numbers that tables and figures print beside the comfort shares)."""
+    comfort, acceptable = thresholds
+    return dict(comfort=f"{comfort:g}", acceptable=f"{acceptable:g}")
+
+
 def _ratio(a, b, scale=1.0):
     return float(scale * a / b) if b > 0 else float("nan")
 

@@ -82,16 +82,17 @@ RAMP_DEMAND_METRICS = [("ramp_served_veh_per_h", "ramp served (veh/h)", "{:.0f}"
 MAIN_METRICS = PAPER_METRICS + RAMP_DEMAND_METRICS
 MISSING = "-"                           # a cell whose finished units never recorded the key (units of older code)
 NO_RESULT = "n/a"                       # a cell without a finished unit, or with no finite value
+# {comfort}/{acceptable} in a label: the scenario's metrics.comfort_accel / acceptable_accel (metrics.accel_labels)
 TABLES = [
     ("Queue length (vehicles below 2 m/s, mean over time)",
      [("queue_premerge_mean", "pre-merging", "{:.2f}"), ("queue_accel_lane_mean", "acceleration lane", "{:.2f}"),
       ("queue_ramp_mean", "on-ramp", "{:.2f}")]),
     ("Comfort (share of vehicle-steps above the thresholds, mean |jerk|)",
-     [("share_above_comfort_pct", "|a|>1.47 (%)", "{:.1f}"), ("share_above_acceptable_pct", "|a|>2.12 (%)", "{:.1f}"),
+     [("share_above_comfort_pct", "|a|>{comfort} (%)", "{:.1f}"), ("share_above_acceptable_pct", "|a|>{acceptable} (%)", "{:.1f}"),
       ("mean_abs_jerk_mps3", "|jerk| (m/s^3)", "{:.2f}")]),
     ("AV comfort past the warm-up zone (share of AV-steps above the thresholds, mean |jerk|; docs/metrics.md)",
-     [("av_past_warmup_share_above_comfort_pct", "AV |a|>1.47 (%)", "{:.1f}"),
-      ("av_past_warmup_share_above_acceptable_pct", "AV |a|>2.12 (%)", "{:.1f}"),
+     [("av_past_warmup_share_above_comfort_pct", "AV |a|>{comfort} (%)", "{:.1f}"),
+      ("av_past_warmup_share_above_acceptable_pct", "AV |a|>{acceptable} (%)", "{:.1f}"),
       ("av_past_warmup_mean_abs_jerk_mps3", "AV |jerk| (m/s^3)", "{:.2f}")]),
     ("Decision latency (policy forward pass for all agents of a step) and closed-loop step, ms",
      [("decision_ms_p50", "decision p50", "{:.2f}"), ("decision_ms_p90", "decision p90", "{:.2f}"),
@@ -599,9 +600,13 @@ def format_tables(plan: Plan, results: dict) -> str:
     out += _spread_table(methods, plan.prs, agg, MAIN_METRICS)
     out += ["", "## Reference policies on the same seeds", ""]
     out += _table(list(REFERENCES), plan.prs, agg, MAIN_METRICS)
+    from zmerge_jax.config import load_config
+    from zmerge_jax.metrics import accel_labels, accel_thresholds
+
+    labels = accel_labels(accel_thresholds(load_config(plan.config, list(plan.overrides)).metrics))
     for title, metrics in TABLES:
         out += ["", f"## {title}", ""]
-        out += _table(methods + list(REFERENCES), plan.prs, agg, metrics)
+        out += _table(methods + list(REFERENCES), plan.prs, agg, [(k, name.format(**labels), f) for k, name, f in metrics])
     out += ["", f"The paper's decision time (its Fig. 'Computational overhead', a Mac Mini M4 Pro, 6,000 steps, one "
             f"cycle = states, actions, sending them, next states): mean {PAPER_DECISION_MS['mean']} ms, p90 below "
             f"{PAPER_DECISION_MS['p90_below']:g} ms; the nearest of ours is the closed-loop step."]

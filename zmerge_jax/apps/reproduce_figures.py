@@ -22,12 +22,12 @@ import numpy as np  # noqa: E402
 
 from zmerge_jax.apps.reproduce import (COLORS, LABELS, MIN_DURATION, PAPER_DECISION_MS, PROFILE_TIMES,  # noqa: E402
                                        PROFILE_WINDOW, REFERENCES, figure_pr)
+from zmerge_jax.metrics import accel_labels, accel_thresholds  # noqa: E402
 
 SMOOTH_S = 10.0       # s, moving average of the speed over time
 SPACE_BIN_M = 10.0    # m, space-time cells
 TIME_BIN_S = 5.0      # s
 MIN_LIFE_S = 2.0      # s: a profiled vehicle has been on the segment at least this long
-COMFORT = (1.47, 2.12)  # m/s^2, comfortable and acceptable accelerations (the paper's thresholds)
 
 
 def _finished(units, label, pr):
@@ -155,6 +155,7 @@ def pick_profile(traj, dt: float, t_inject: float, ramp: bool):
 def acceleration_profiles(plan, units, cfg, path: Path) -> Path:
     pr, dt = figure_pr(plan.prs), cfg.sim.step_length
     times = profile_times(plan.duration)
+    thresholds = accel_thresholds(cfg.metrics)
     fig, axes = plt.subplots(2, len(times), figsize=(4.2 * len(times), 6.5), sharey=True, constrained_layout=True)
     for label in list(plan.methods) + ["hv"]:
         traced = [u for u in _finished(units, label, pr) if u.trace]
@@ -169,14 +170,14 @@ def acceleration_profiles(plan, units, cfg, path: Path) -> Path:
     for row, who in enumerate(("ramp vehicle", "mainline vehicle")):
         for col, t_inj in enumerate(times):
             ax = axes[row, col]
-            for thr, ls in zip(COMFORT, (":", "--")):
+            for thr, ls in zip(thresholds, (":", "--")):
                 ax.axhline(thr, color="grey", lw=0.7, ls=ls)
                 ax.axhline(-thr, color="grey", lw=0.7, ls=ls)
             ax.axvspan(cfg.road.merge_start, cfg.road.accel_lane_end, color="khaki", alpha=0.3, lw=0)
             ax.set_title(f"{who} injected near {t_inj:.0f} s")
             ax.set_xlabel("position [m] (shaded: merging zone)")
             if col == 0:
-                ax.set_ylabel("acceleration [m/s^2] (lines: ±1.47, ±2.12)")
+                ax.set_ylabel("acceleration [m/s^2] (lines: ±{comfort}, ±{acceptable})".format(**accel_labels(thresholds)))
             ax.legend(fontsize=7)
     fig.suptitle(f"Acceleration profiles, largest variation among the vehicles injected within ±{PROFILE_WINDOW:g} s, "
                  f"PR {100 * pr:g} %, SUMO seed {plan.sumo_seeds[0]}")

@@ -38,14 +38,15 @@ CARD_VERSION = 1
 README = "README.md"
 SHIPPED = ("config.yaml", "eval.csv", "summary.json")  # copied beside policy.msgpack when the run has them
 MAX_POLICY_BYTES = 1_000_000  # a shipped policy.msgpack above this is refused (the networks of fast.yaml: ~0.2 MB)
-# SUMO figures on the card: (summary key, column label, format)
+# SUMO figures on the card: (summary key, column label, format); {comfort}/{acceptable} are the card's
+# metrics.comfort_accel / acceptable_accel (metrics.accel_labels)
 CARD_METRICS = (
     ("ramp_success_rate_pct", "ramp success %", "{:.1f}"),
     ("average_speed_mps", "speed m/s", "{:.2f}"),
     ("av_collision_rate_pct", "AV coll. %", "{:.2f}"),
-    ("av_past_warmup_share_above_acceptable_pct", "AV |a|>2.12 % (past warm-up)", "{:.1f}"),
+    ("av_past_warmup_share_above_acceptable_pct", "AV |a|>{acceptable} % (past warm-up)", "{:.1f}"),
     ("av_past_warmup_mean_abs_jerk_mps3", "AV jerk m/s^3 (past warm-up)", "{:.2f}"),
-    ("share_above_acceptable_pct", "all |a|>2.12 %", "{:.1f}"),
+    ("share_above_acceptable_pct", "all |a|>{acceptable} %", "{:.1f}"),
     ("mean_abs_jerk_mps3", "all jerk m/s^3", "{:.2f}"),
     ("invalid_action_share_pct", "replaced by profiler %", "{:.1f}"),
 )
@@ -137,6 +138,7 @@ def score_table(rows: list[dict]) -> list[dict]:
 def ship(run_dir: str | Path, name: str, policies: str | Path = "policies", sumo: tuple = (),
          command: str | None = None, commit: str | None = None) -> Path:
     """Copy ``run_dir``'s policy into ``policies/name`` (module docstring), write its card and the README."""
+    from zmerge_jax.metrics import accel_thresholds
     from zmerge_jax.policy import CheckpointError, POLICY_FILE, policy_file, read_config, read_file, save_policy
 
     run_dir, dest = Path(run_dir), Path(policies) / name
@@ -182,7 +184,7 @@ def ship(run_dir: str | Path, name: str, policies: str | Path = "policies", sumo
         ship_command=(f"zmerge sumo-eval --checkpoint runs/{name} --seeds 3 --first-seed 5001 --duration 600 --out "
                       f"results/{name}-sumo && zmerge ship runs/{name} --name {name} --sumo results/{name}-sumo"),
         fast_eval={k: summary.get("final_eval", {}).get(k) for k, _, _ in CARD_METRICS},
-        sumo=score_table(rows))
+        accel_thresholds=accel_thresholds(cfg.metrics), sumo=score_table(rows))
     (dest / CARD_FILE).write_text(json.dumps(card, indent=2, default=float) + "\n")
     write_readme(policies)
     return dest
@@ -207,6 +209,9 @@ def _minutes(seconds) -> str:
 
 
 def format_readme(all_cards: list[dict]) -> str:
+    from zmerge_jax.config import MetricsConfig
+    from zmerge_jax.metrics import accel_labels, accel_thresholds
+
     lines = ["# Shipped policies", "",
              "Trained policies, loadable as they are (no training needed):", "", "```bash",
              "zmerge eval --checkpoint policies/NAME --pr 0.6               # fast simulator, beside keep and rule",
@@ -235,7 +240,8 @@ def format_readme(all_cards: list[dict]) -> str:
         if not c["sumo"]:
             lines += ["No SUMO scores on this card yet (ship it with `--sumo`).", ""]
             continue
-        head = ["PR", "SUMO seeds", "s"] + [label for _, label, _ in CARD_METRICS]
+        labels = accel_labels(c.get("accel_thresholds") or accel_thresholds(MetricsConfig()))  # older cards: defaults
+        head = ["PR", "SUMO seeds", "s"] + [label.format(**labels) for _, label, _ in CARD_METRICS]
         lines += ["SUMO, mean ± std over seeds:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for s in c["sumo"]:
             seeds = s["seeds"]

@@ -28,7 +28,7 @@ import numpy as np
 import yaml
 
 from zmerge_jax.config import Config, to_dict
-from zmerge_jax.metrics import summarize, summarize_agents
+from zmerge_jax.metrics import accel_thresholds, summarize, summarize_agents
 from zmerge_jax.policy import CHECKPOINT_FILE, CheckpointError, load_policy
 from zmerge_jax.training import checkpoint
 from zmerge_jax.training.train import UPDATE_KEYS, Trainer
@@ -263,7 +263,7 @@ def score_checkpoint(path: str | Path, episodes: int | None = None, steps: int |
     if references:
         results.update(evaluate_references(trainer, key))
     return dict(checkpoint=str(path), method=cfg.env.method, penetration_rate=t.eval_penetration_rate,
-                accel_thresholds=(cfg.metrics.comfort_accel, cfg.metrics.acceptable_accel),
+                accel_thresholds=accel_thresholds(cfg.metrics),
                 max_vehicles=cfg.traffic.max_vehicles,
                 episodes=t.eval_envs, steps=t.eval_steps, seed=t.eval_seed, overrides=list(overrides), results=results,
                 beats_rule=beats(results["learned"], results["rule"]) if references else None)

@@ -1,4 +1,4 @@
-seed: 1
+seed: 0
 road:
   length: 320.0
   warmup_end: 50.0
@@ -81,11 +81,12 @@ agent:
   - 128
   - 128
   accel_min: -4.5
-  accel_max: 2.6
+  accel_max: 2.0
   gap_min: 5.0
   gap_max: 20.0
   multi_pass: false
   shield: true
+  mask_infeasible: true
 train:
   num_envs: 32
   total_steps: 45000

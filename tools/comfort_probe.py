@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from zmerge_jax.config import load_config, apply_overrides, from_dict, to_dict, Config
+from zmerge_jax.config import Config, apply_overrides, from_dict, load_config, to_dict
 from zmerge_jax.env import MergeEnv
-from zmerge_jax.methods import ACTION_NAMES, ACCELERATE
+from zmerge_jax.methods import ACCELERATE, ACTION_NAMES, KEEP
 from zmerge_jax.rollout import env_scan_body
 
 
@@ -66,6 +66,13 @@ def probe(cfg: Config, policy, envs: int, steps: int, seed: int) -> dict:
     out["mean_abs_jerk"] = float(np.abs(a1 - a0)[both].mean() / cfg.sim.step_length) if both.any() else None
     k0, k1 = r["checked"][:, :-1], r["checked"][:, 1:]
     out["kind_switch_pct"] = 100.0 * float((both & (k0 != k1)).sum()) / max(int(both.sum()), 1)
+    # where the jerk comes from: the summed |da| of steps that switch the discrete action, and of the others
+    da = np.abs(a1 - a0)
+    total = max(float(da[both].sum()), 1e-9)
+    out["jerk_share_from_kind_switch_pct"] = 100.0 * float(da[both & (k0 != k1)].sum()) / total
+    out["jerk_share_from_keep_to_keep_pct"] = 100.0 * float(da[both & (k0 == k1) & (k0 == KEEP)].sum()) / total
+    out["jerk_share_from_accelerate_to_accelerate_pct"] = 100.0 * float(
+        da[both & (k0 == k1) & (k0 == ACCELERATE)].sum()) / total
     out["av_speed_mean"] = float(r["v"][who].mean())
     return out
 

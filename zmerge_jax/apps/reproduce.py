@@ -578,6 +578,9 @@ def _spread_table(methods, prs, agg, metrics) -> list[str]:
 
 
 def format_tables(plan: Plan, results: dict) -> str:
+    from zmerge_jax.config import load_config
+    from zmerge_jax.metrics import accel_labels, accel_thresholds
+
     agg, methods = results["aggregate"], list(plan.methods)
     n_t, n_s = plan.train_seeds, len(plan.sumo_seeds)
     seeds = f"SUMO seeds {plan.sumo_seeds[0]}-{plan.sumo_seeds[-1]}"
@@ -600,9 +603,6 @@ def format_tables(plan: Plan, results: dict) -> str:
     out += _spread_table(methods, plan.prs, agg, MAIN_METRICS)
     out += ["", "## Reference policies on the same seeds", ""]
     out += _table(list(REFERENCES), plan.prs, agg, MAIN_METRICS)
-    from zmerge_jax.config import load_config
-    from zmerge_jax.metrics import accel_labels, accel_thresholds
-
     labels = accel_labels(accel_thresholds(load_config(plan.config, list(plan.overrides)).metrics))
     for title, metrics in TABLES:
         out += ["", f"## {title}", ""]

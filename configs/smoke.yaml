@@ -7,6 +7,7 @@ env:
   episode_steps: 400
 agent:
   hidden: [64, 64]
+  mask_infeasible: true     # as configs/fast.yaml: lane changes the profiler would refuse are never chosen
 train:
   num_envs: 8
   total_steps: 1500

@@ -246,8 +246,9 @@ def test_smoke_run_learns_beyond_the_random_policy(smoke_run):
     untrained = score(tr.evaluate(tr.init(jax.random.PRNGKey(cfg.seed)).learner, key))  # the same nets at step 0
     rand, keep = score(tr.evaluate_reference("random", key)), score(tr.evaluate_reference("keep", key))
     assert learned["agent_steps"] > 1000
-    # measured with the LC2013 lane-end model (issue 14): learned -0.668 against -0.741 for the same nets at
-    # step 0 (0.07 ahead; 0.1 held on the earlier, easier merging model)
+    # measured with LC2013's keep right and speed-gain horizon (issue 14) and configs/smoke.yaml's profiler mask:
+    # learned -0.656 against -0.731 for the same nets at step 0 (0.075 ahead; without the mask this model gave
+    # -0.736 against -0.729: the smoke run did not learn in its 1,500 steps)
     margin = 0.05
     assert learned["reward_per_agent_step"] > max(rand, keep, untrained) + margin, (learned["reward_per_agent_step"],
                                                                                    rand, keep, untrained)

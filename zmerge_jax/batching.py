@@ -131,13 +131,19 @@ def after_sim_step_on_view(env: MergeEnv, view_slots: int, key_channel: jax.Arra
         key_channel, params, _state_view(state, view_slots), compaction.state_view(new_sim, view_slots),
         compaction.view(events, view_slots), road=road_sums(params, new_sim.vehicles, env.sim.num_lanes))
     _, fresh = env.reset(None, params)
-    ch = part.channel  # the step's delivery reaches the slots past the view too (no losses)
-    received = jnp.where(ch.fresh[-1], ch.history[-1][None, :], state.channel.received)
+    ch = part.channel
+    received = _received_on_all_slots(ch, state.channel.received)
     put = compaction.put_back
     next_state = put(fresh.replace(sim=new_sim, channel=ch.replace(received=received)), part.replace(sim=new_sim))
     zeros = jnp.zeros((n,), reward.dtype)
     return (put(jnp.zeros((n, OBS_DIM), jnp.float32), obs), next_state, put(zeros, reward),
             put(jnp.zeros((n,), bool), done), {k: put(jnp.zeros((n,), v.dtype), v) for k, v in terms.items()})
+
+
+def _received_on_all_slots(channel_after, received_before):
+    """The channel's ``received`` on all slots after a step computed on a view: the step's delivery (the newest
+    history entry, where fresh) reaches the slots past the view too (a lossless channel, as on views)."""
+    return jnp.where(channel_after.fresh[-1], channel_after.history[-1][None, :], received_before)
 
 
 def _state_view(state: EnvState, k: int) -> EnvState:
@@ -154,8 +160,8 @@ def _step_unview(env: MergeEnv, params: SimParams, before: EnvState, out):
     n = env.sim.num_slots
     _, fresh = env.reset(None, params)
     stepped = compaction.empty_after_step(before.sim.vehicles)
-    ch = state.channel  # the step's delivery reaches the slots past the view too (no losses on views)
-    received = jnp.where(ch.fresh[-1], ch.history[-1][None, :], before.channel.received)
+    ch = state.channel
+    received = _received_on_all_slots(ch, before.channel.received)
     truncated = info["truncated"]
 
     def pick(after_reset, after_step):

@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml constraints.txt | $(PY)
 install: $(STAMP)
 
 test: install
-	$(PY) -m pytest -q -n 2 --dist loadgroup tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25 tests
 
 # The fast simulator on the paper's scenario, then zmerge trained for DEMO_MINUTES (configs/fast.yaml; an
 # interrupted demo resumes its run) and scored beside the keep and rule policies.

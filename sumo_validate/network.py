@@ -33,7 +33,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+import numpy as np
+
 from zmerge_jax.config import Config, to_dict
+from zmerge_jax.types import av_accel
 
 from sumo_validate.settings import SumoSettings, import_sumo, sumo_binary, sumo_version
 
@@ -76,7 +79,8 @@ def edge_geometry(cfg: Config) -> dict:
 def scenario_key(cfg: Config, settings: SumoSettings, duration: float) -> str:
     """Hash of everything the files are made of (the sections SUMO reads, the settings, SUMO's version)."""
     inputs = dict(road=to_dict(cfg.road), traffic=to_dict(cfg.traffic), driver=to_dict(cfg.driver),
-                  sim=to_dict(cfg.sim), settings=settings.scenario_fields(), duration=float(duration),
+                  sim=to_dict(cfg.sim), av_accel=_av_vtype_accel(cfg), settings=settings.scenario_fields(),
+                  duration=float(duration),
                   sumo=sumo_version(), build=BUILD_VERSION)
     return hashlib.sha1(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -158,13 +162,19 @@ def _write_network(cfg: Config, settings: SumoSettings, out: Path) -> None:
 CAR_FOLLOW_MODELS = {"idm": "IDM", "krauss": "Krauss"}  # driver.model -> SUMO carFollowModel
 
 
-def vtype_attributes(cfg: Config) -> str:
-    """The car-following / LC2013 attributes of both vTypes, from ``cfg.driver`` (speedDev 0: no random speed
-    factors): IDM with its ``delta``, or Krauss with its dawdling ``sigma``."""
+def _av_vtype_accel(cfg: Config) -> float:
+    return float(av_accel(cfg.driver.accel, cfg.agent.accel_max, xp=np))
+
+
+def vtype_attributes(cfg: Config, av: bool = False) -> str:
+    """The car-following / LC2013 attributes of a vType, from ``cfg.driver`` (speedDev 0: no random speed
+    factors): IDM with its ``delta``, or Krauss with its dawdling ``sigma``. The AV vType (``av``) takes
+    ``accel`` = ``types.av_accel`` (min(driver.accel, agent.accel_max)), the HV vType ``driver.accel``."""
     d = cfg.driver
     model = (f'carFollowModel="Krauss" sigma="{d.sigma}"' if d.model == "krauss"
              else f'carFollowModel="IDM" delta="{d.delta}"')
-    return (f'{model} accel="{d.accel}" decel="{d.decel}" emergencyDecel="{d.emergency_decel}" '
+    accel = _av_vtype_accel(cfg) if av else d.accel
+    return (f'{model} accel="{accel}" decel="{d.decel}" emergencyDecel="{d.emergency_decel}" '
             f'tau="{d.tau}" minGap="{d.min_gap}" length="{d.length}" maxSpeed="{d.max_speed}" '
             f'speedFactor="{d.speed_factor}" speedDev="0" laneChangeModel="LC2013" lcAssertive="{d.lc_assertive}" '
             f'lcSpeedGain="{d.lc_speed_gain}" lcKeepRight="{d.lc_keep_right}" lcCooperative="{d.lc_cooperative}" '
@@ -175,11 +185,10 @@ def vtype_attributes(cfg: Config) -> str:
 def _write_routes(cfg: Config, settings: SumoSettings, out: Path, duration: float) -> None:
     t = cfg.traffic
     pr = t.penetration_rate
-    attrs = vtype_attributes(cfg)
     depart_speed = settings.depart_speed or t.depart_speed
     lines = ["<routes>", f'  <vTypeDistribution id="{MIXED_TYPE}">',
-             f'    <vType id="{AV_TYPE}" probability="{pr}" color="0,0.6,1" {attrs}/>',
-             f'    <vType id="{HV_TYPE}" probability="{1.0 - pr}" color="1,1,0" {attrs}/>',
+             f'    <vType id="{AV_TYPE}" probability="{pr}" color="0,0.6,1" {vtype_attributes(cfg, av=True)}/>',
+             f'    <vType id="{HV_TYPE}" probability="{1.0 - pr}" color="1,1,0" {vtype_attributes(cfg)}/>',
              "  </vTypeDistribution>",
              f'  <route id="r_{MAIN}" edges="{MAIN} {MERGE} {OUT}"/>',
              f'  <route id="r_{RAMP}" edges="{RAMP} {MERGE} {OUT}"/>']

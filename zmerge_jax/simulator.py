@@ -122,6 +122,7 @@ class Simulator:
         layout = self.layout
         v, x, lane = veh.v, veh.x, veh.lane
         v0 = idm.desired_speed(d, road.speed_limit)
+        d_own = d.of_vehicles(veh.is_av)  # a vehicle's own car-following terms: the AVs' accel is av_accel
 
         lead, foll, l_lead, l_foll = lane_neighbours(layout, sorted_keys, (1,))
         free = idm.free_term(d, v, v0)
@@ -138,13 +139,13 @@ class Simulator:
 
         def follow_speed(v_ego, gap, v_leader, has_leader, s0, free_ego):
             if use_krauss:
-                return krauss.follow_speed(d, v_ego, gap, v_leader, has_leader, s0, dt)
-            return idm.follow_speed(d, v_ego, gap, v_leader, has_leader, v0, s0, dt, free_ego)
+                return krauss.follow_speed(d_own, v_ego, gap, v_leader, has_leader, s0, dt)
+            return idm.follow_speed(d_own, v_ego, gap, v_leader, has_leader, v0, s0, dt, free_ego)
 
         v_follow = follow_speed(v, gap_to(lead), speed_of(lead), lead.exists, veh.min_gap, free)
         lane_end = road.accel_lane_end - x
-        v_stop = jnp.where(lane == 0, krauss.stop_speed(d, v, lane_end, dt) if use_krauss
-                           else idm.stop_speed(d, v, lane_end, v0, dt, free), jnp.inf)
+        v_stop = jnp.where(lane == 0, krauss.stop_speed(d_own, v, lane_end, dt) if use_krauss
+                           else idm.stop_speed(d_own, v, lane_end, v0, dt, free), jnp.inf)
         comfortable = v - d.decel * dt
 
         # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
@@ -155,9 +156,9 @@ class Simulator:
 
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
         if use_krauss:
-            v_next = krauss.finalize_speed(d, v, v_safe, v0, dt, key)
+            v_next = krauss.finalize_speed(d_own, v, v_safe, v0, dt, key)
         else:
-            v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
+            v_next = idm.finalize_speed(d_own, v, v_safe, v0, dt)
         # LC2013 speed advice of the last lane-change phase (mergers and their neighbours; dynamics/strategic.py)
         v_next = strategic.patch_speed(d, v_next, veh.lc_advice)
         v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)

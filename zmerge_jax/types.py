@@ -61,6 +61,21 @@ class DriverParams:
     overtake_right: jax.Array              # () 0/1
     congested_speed: jax.Array             # m/s
     sigma: jax.Array                       # () Krauss dawdling (driver.model=krauss)
+    av_accel_max: jax.Array                # () m/s^2 agent.accel_max: caps the AVs' own accel (av_accel)
+
+    def of_vehicles(self, is_av):
+        """These parameters with ``accel`` per vehicle slot: ``av_accel`` where ``is_av``, else ``accel``.
+
+        Used only in a vehicle's own car-following terms (simulator.plan_speeds; docs/model.md)."""
+        return self.replace(accel=jnp.where(is_av, av_accel(self.accel, self.av_accel_max), self.accel))
+
+
+def av_accel(driver_accel, accel_max, xp=jnp):
+    """The AVs' own maximum acceleration (IDM ``a``, SUMO vType ``accel``): ``min(driver.accel, agent.accel_max)``.
+
+    One definition for both simulators: the fast one per slot (``DriverParams.of_vehicles``), the SUMO twin for
+    the AV vType (``xp=numpy``, so that the float64 configured value is written unchanged)."""
+    return xp.minimum(driver_accel, accel_max)
 
 
 @struct.dataclass
@@ -127,7 +142,8 @@ def make_params(cfg: Config) -> SimParams:
     return SimParams(
         road=RoadParams(**_leafs_from(cfg.road, RoadParams, extra=dict(ramp_start=cfg.road.ramp_start))),
         traffic=TrafficParams(**_leafs_from(cfg.traffic, TrafficParams)),
-        driver=DriverParams(**_leafs_from(cfg.surrogate.apply(cfg.driver), DriverParams)),
+        driver=DriverParams(**_leafs_from(cfg.surrogate.apply(cfg.driver), DriverParams,
+                                          extra=dict(av_accel_max=cfg.agent.accel_max))),
         sim=SimStepParams(**_leafs_from(cfg.sim, SimStepParams)),
         metrics=MetricsParams(**_leafs_from(cfg.metrics, MetricsParams)),
         reward=RewardParams(**_leafs_from(cfg.reward, RewardParams)),

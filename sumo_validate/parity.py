@@ -42,6 +42,7 @@ PLATOON_LEADER_X = 300.0     # m, front bumper of the leader at t = 0
 PLATOON_GAP = 40.0           # m, initial bumper gaps
 PLATOON_SPEED = 25.0         # m/s, initial speed of every vehicle
 PLATOON_FOLLOWERS = 4
+PLATOON_AV_FOLLOWERS = (1, 3)  # ``platoon(av_followers=True)``: these followers are AVs (vType "av", is_av)
 PER_RUN_TOTALS = ("vehicle_steps", "collisions", "ramp_resolved", "ramp_inserted")
 TRAFFIC_METRICS = (
     ("average_speed_mps", "mean speed, m/s", "{:.2f}"),
@@ -61,12 +62,13 @@ TRAFFIC_METRICS = (
 )
 
 
-def leader_profile(num_steps: int, dt: float) -> np.ndarray:
-    """(T,) leader speeds: 25 m/s for 5 s, -3 m/s^2 to 10 m/s, 10 m/s for 5 s, +1.5 m/s^2 back to 25 m/s."""
+def leader_profile(num_steps: int, dt: float, reaccel: float = 1.5) -> np.ndarray:
+    """(T,) leader speeds: 25 m/s for 5 s, -3 m/s^2 to 10 m/s, 10 m/s for 5 s, +``reaccel`` m/s^2 back to
+    25 m/s (a ``reaccel`` above the followers' IDM ``a`` opens their gaps: they accelerate at nearly ``a``)."""
     t = np.arange(1, num_steps + 1) * dt
     v = np.full(num_steps, PLATOON_SPEED)
     v = np.where(t > 5.0, np.maximum(PLATOON_SPEED - 3.0 * (t - 5.0), 10.0), v)
-    return np.where(t > 15.0, np.minimum(10.0 + 1.5 * (t - 15.0), PLATOON_SPEED), v)
+    return np.where(t > 15.0, np.minimum(10.0 + reaccel * (t - 15.0), PLATOON_SPEED), v)
 
 
 def platoon_config(cfg: Config) -> Config:
@@ -80,9 +82,17 @@ def platoon_initial(cfg: Config):
     return x, np.full(x.shape, PLATOON_SPEED)
 
 
-def platoon_zmerge(cfg: Config, profile: np.ndarray, seeds=(0,)):
+def platoon_is_av(av_followers: bool) -> np.ndarray:
+    """(K,) bool: which platoon vehicles are AVs (none, or ``PLATOON_AV_FOLLOWERS``); the leader never is."""
+    is_av = np.zeros(PLATOON_FOLLOWERS + 1, bool)
+    if av_followers:
+        is_av[list(PLATOON_AV_FOLLOWERS)] = True
+    return is_av
+
+
+def platoon_zmerge(cfg: Config, profile: np.ndarray, seeds=(0,), av_followers: bool = False):
     """(x (T, K), v (T, K)) from zmerge_jax's simulator; with several ``seeds`` (the PRNG of Krauss's dawdling),
-    (S, T, K) arrays, one run per seed (vmapped)."""
+    (S, T, K) arrays, one run per seed (vmapped). ``av_followers``: ``platoon_is_av``."""
     import jax
     import jax.numpy as jnp
 
@@ -92,7 +102,7 @@ def platoon_zmerge(cfg: Config, profile: np.ndarray, seeds=(0,)):
     sim, params = Simulator.from_config(cfg)
     x0, v0 = platoon_initial(cfg)
     k = x0.shape[0]
-    state = sim.state_from_arrays(params, x0, v0, np.ones(k, np.int32))
+    state = sim.state_from_arrays(params, x0, v0, np.ones(k, np.int32), is_av=platoon_is_av(av_followers))
     mask = jnp.zeros(sim.num_slots, bool).at[0].set(True)
 
     def body(s, inputs):
@@ -111,9 +121,11 @@ def platoon_zmerge(cfg: Config, profile: np.ndarray, seeds=(0,)):
     return (x[0], v[0]) if len(seeds) == 1 else (x, v)
 
 
-def platoon_sumo(cfg: Config, profile: np.ndarray, settings: SumoSettings = SumoSettings(), seed: int = 0):
-    """(x (T, K), v (T, K)) from SUMO on the network built from ``cfg``, run with ``--seed seed``."""
-    from sumo_validate.network import HV_TYPE, MAIN, build_scenario
+def platoon_sumo(cfg: Config, profile: np.ndarray, settings: SumoSettings = SumoSettings(), seed: int = 0,
+                 av_followers: bool = False):
+    """(x (T, K), v (T, K)) from SUMO on the network built from ``cfg``, run with ``--seed seed``; the AVs of
+    ``platoon_is_av`` take the AV vType (not driven by an agent: its car-following model drives them)."""
+    from sumo_validate.network import AV_TYPE, HV_TYPE, MAIN, build_scenario
     from sumo_validate.settings import import_sumo
 
     ts, _ = import_sumo()
@@ -122,8 +134,8 @@ def platoon_sumo(cfg: Config, profile: np.ndarray, settings: SumoSettings = Sumo
     ids = [f"p{i}" for i in range(len(x0))]
     ts.start(scenario.sumo_args(seed=seed))
     try:
-        for vid, x, v in zip(ids, x0, v0):
-            ts.vehicle.add(vid, f"r_{MAIN}", typeID=HV_TYPE, departLane="0", departPos=str(x), departSpeed=str(v))
+        for vid, x, v, av in zip(ids, x0, v0, platoon_is_av(av_followers)):
+            ts.vehicle.add(vid, f"r_{MAIN}", typeID=AV_TYPE if av else HV_TYPE, departLane="0", departPos=str(x), departSpeed=str(v))
         ts.simulationStep()  # insertion: nobody moves
         ts.vehicle.setSpeedMode(ids[0], settings.av_speed_mode)
         xs, vs = [], []
@@ -139,14 +151,23 @@ def platoon_sumo(cfg: Config, profile: np.ndarray, settings: SumoSettings = Sumo
     return np.asarray(xs), np.asarray(vs)
 
 
-def platoon(cfg: Config, duration: float = 30.0, settings: SumoSettings = SumoSettings()) -> dict:
-    """Both simulators on the scripted platoon; largest |dx| and |dv| per vehicle and overall."""
+def platoon(cfg: Config, duration: float = 30.0, settings: SumoSettings = SumoSettings(),
+            av_followers: bool = False, reaccel: float = 1.5) -> dict:
+    """Both simulators on the scripted platoon; largest |dx| and |dv| per vehicle and overall, and each
+    vehicle's largest acceleration in each (``av_followers``: followers ``PLATOON_AV_FOLLOWERS`` are AVs;
+    ``reaccel``: ``leader_profile``)."""
     pcfg = platoon_config(cfg)
-    profile = leader_profile(int(round(duration / pcfg.sim.step_length)), pcfg.sim.step_length)
-    xz, vz = platoon_zmerge(pcfg, profile)
-    xs, vs = platoon_sumo(pcfg, profile, settings)
+    profile = leader_profile(int(round(duration / pcfg.sim.step_length)), pcfg.sim.step_length, reaccel)
+    xz, vz = platoon_zmerge(pcfg, profile, av_followers=av_followers)
+    xs, vs = platoon_sumo(pcfg, profile, settings, av_followers=av_followers)
     dx, dv = np.abs(xz - xs).max(axis=0), np.abs(vz - vs).max(axis=0)
+
+    def max_accel(v):
+        return (np.diff(v, axis=0).max(axis=0) / pcfg.sim.step_length).tolist()
+
     return dict(steps=len(profile), vehicles=len(dx), max_dx_m=dx.tolist(), max_dv_mps=dv.tolist(),
+                is_av=platoon_is_av(av_followers).tolist(), max_accel_sumo=max_accel(vs),
+                max_accel_zmerge=max_accel(vz),
                 max_dx_overall_m=float(dx.max()), max_dv_overall_mps=float(dv.max()),
                 min_follower_speed_sumo=float(vs[:, 1:].min()), min_follower_speed_zmerge=float(vz[:, 1:].min()),
                 final_x_sumo=xs[-1].tolist(), final_x_zmerge=xz[-1].tolist())

@@ -78,3 +78,19 @@ def test_insertion_rule_and_inflow_match_sumo(tmp_path, model, depart):
     if model == "idm":
         assert abs(sumo["speed_quartiles"][1] - fast["speed_quartiles"][1]) < 1.0, (sumo, fast)
         assert abs(sumo["inflow_veh_per_h"] / fast["inflow_veh_per_h"] - 1.0) < 0.10, (sumo, fast)
+
+
+def test_av_acceleration_cap_is_the_same_in_both_simulators(tmp_path):
+    """agent.accel_max 2.0 < driver.accel 2.6: the AV followers of the platoon (1 and 3; not driven by an agent,
+    their own IDM drives them) accelerate at most types.av_accel = 2.0 m/s^2 in both simulators, and close to
+    it: the leader pulls away at 6 m/s^2 (follower 1 as an HV reaches 2.49 m/s^2 there, measured); the
+    trajectories agree within the platoon's float32 tolerances."""
+    cfg = load_config(DEFAULT_CONFIG, ["agent.accel_max=2.0"])
+    result = platoon(cfg, duration=20.0, settings=SumoSettings(cache_dir=str(tmp_path)), av_followers=True,
+                     reaccel=6.0)
+    assert result["is_av"] == [False, True, False, True, False]
+    assert result["max_dx_overall_m"] < 0.02, result["max_dx_m"]
+    assert result["max_dv_overall_mps"] < 1e-3, result["max_dv_mps"]
+    for sim in ("sumo", "zmerge"):
+        top_av = max(a for a, is_av in zip(result[f"max_accel_{sim}"], result["is_av"]) if is_av)
+        assert 1.9 < top_av <= 2.0 + 1e-3, (sim, result[f"max_accel_{sim}"])

@@ -75,6 +75,7 @@ reward:
   ttc_threshold: 1.2
   lateral_threshold: 12.0
   comfort_accel: 2.6
+  comfort_jerk: 0.0          # |jerk| above this is penalised in the comfort term, m/s^3 (0 = off: the paper's term)
   speed_min: 0.0
   lateral_min: 0.5
   collision_penalty: 0.0     # extra, unsquashed penalty in a collision step (0 = the paper's reward)
@@ -86,6 +87,7 @@ agent:
   gap_max: 20.0
   multi_pass: false
   shield: false              # safety shield on lane changes and accelerations (actions.py); off = the paper's profiler
+  cap_idm_accel: false       # AVs' own IDM accel = min(driver.accel, accel_max) (types.av_accel; docs/model.md)
   mask_infeasible: false     # greedy/exploring choice and target skip what the profiler would refuse (actions.feasible_kinds)
 train:
   num_envs: 1   # parallel training environments

@@ -36,7 +36,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from zmerge_jax.config import Config, to_dict
-from zmerge_jax.types import av_accel
+from zmerge_jax.types import av_accel, av_accel_cap
 
 from sumo_validate.settings import SumoSettings, import_sumo, sumo_binary, sumo_version
 
@@ -163,13 +163,14 @@ CAR_FOLLOW_MODELS = {"idm": "IDM", "krauss": "Krauss"}  # driver.model -> SUMO c
 
 
 def _av_vtype_accel(cfg: Config) -> float:
-    return float(av_accel(cfg.driver.accel, cfg.agent.accel_max, xp=np))
+    return float(av_accel(cfg.driver.accel, av_accel_cap(cfg), xp=np))
 
 
 def vtype_attributes(cfg: Config, av: bool = False) -> str:
     """The car-following / LC2013 attributes of a vType, from ``cfg.driver`` (speedDev 0: no random speed
     factors): IDM with its ``delta``, or Krauss with its dawdling ``sigma``. The AV vType (``av``) takes
-    ``accel`` = ``types.av_accel`` (min(driver.accel, agent.accel_max)), the HV vType ``driver.accel``."""
+    ``accel`` = ``types.av_accel`` (min(driver.accel, agent.accel_max) with agent.cap_idm_accel), the HV vType
+    ``driver.accel``."""
     d = cfg.driver
     model = (f'carFollowModel="Krauss" sigma="{d.sigma}"' if d.model == "krauss"
              else f'carFollowModel="IDM" delta="{d.delta}"')

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from zmerge_jax.config import Config
+from zmerge_jax.config import Config, replace
 from zmerge_jax.rewards import TERMS, RewardInputs, compute_reward, reward_terms, squashed_total
 from zmerge_jax.types import make_params
 
@@ -123,6 +123,20 @@ def test_comfort(params):
     comfort = terms_of(params, accel=[3.9, -3.9, 2.0, 0.0])["comfort"]
     np.testing.assert_allclose(comfort, [-(1.3 / 3.9), -(1.3 / 3.9), 0.0, 0.0], rtol=1e-6, atol=1e-7)
     assert np.all(np.isfinite(comfort))
+
+
+def test_comfort_jerk_term_is_off_by_default_and_prices_the_jerk_above_its_threshold():
+    """reward.comfort_jerk 2 m/s^3, dt 0.1 s: a step from 0.0 to 2.0 m/s^2 is a jerk of 20 -> -(20 - 2)/20 =
+    -0.9 (both signs), 0.1 m/s^2 per step (1 m/s^3) is free; added to the |a| part; off (0) nothing changes."""
+    base = make_inputs(accel=[2.0, -2.0, 0.1, 3.9])
+    with_prev = base._replace(prev_accel=jnp.asarray([0.0, 0.0, 0.0, 3.9], jnp.float32), step_length=0.1)
+    for cfg, expected in ((Config(), [0.0, 0.0, 0.0, -(1.3 / 3.9)]),
+                          (replace(Config(), reward=dict(comfort_jerk=2.0)), [-0.9, -0.9, 0.0, -(1.3 / 3.9)])):
+        p = make_params(cfg)
+        comfort = np.asarray(reward_terms(p.reward, p.road, with_prev)["comfort"])
+        np.testing.assert_allclose(comfort, expected, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(reward_terms(p.reward, p.road, base)["comfort"]),
+                                   [0.0, 0.0, 0.0, -(1.3 / 3.9)], rtol=1e-6)  # no prev_accel: no jerk term
 
 
 # ------------------------------------------------------------------------------------------- queue

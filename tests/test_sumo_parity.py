@@ -81,11 +81,11 @@ def test_insertion_rule_and_inflow_match_sumo(tmp_path, model, depart):
 
 
 def test_av_acceleration_cap_is_the_same_in_both_simulators(tmp_path):
-    """agent.accel_max 2.0 < driver.accel 2.6: the AV followers of the platoon (1 and 3; not driven by an agent,
+    """agent.cap_idm_accel with agent.accel_max 2.0 < driver.accel 2.6: the AV followers of the platoon (1 and 3; not driven by an agent,
     their own IDM drives them) accelerate at most types.av_accel = 2.0 m/s^2 in both simulators, and close to
     it: the leader pulls away at 6 m/s^2 (follower 1 as an HV reaches 2.49 m/s^2 there, measured); the
     trajectories agree within the platoon's float32 tolerances."""
-    cfg = load_config(DEFAULT_CONFIG, ["agent.accel_max=2.0"])
+    cfg = load_config(DEFAULT_CONFIG, ["agent.accel_max=2.0", "agent.cap_idm_accel=true"])
     result = platoon(cfg, duration=20.0, settings=SumoSettings(cache_dir=str(tmp_path)), av_followers=True,
                      reaccel=6.0)
     assert result["is_av"] == [False, True, False, True, False]

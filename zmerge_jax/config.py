@@ -183,6 +183,8 @@ class RewardConfig:
     ttc_threshold: float = _f(1.2, 0.0, 100.0, lo_open=True, doc="TTC below this is penalised, s")
     lateral_threshold: float = _f(12.0, 0.0, 1000.0, lo_open=True, doc="gap to the target-lane leader/follower below this is penalised, m")
     comfort_accel: float = _f(2.6, 0.0, 30.0, lo_open=True, doc="|a| above this is penalised, m/s^2")
+    comfort_jerk: float = _f(0.0, 0.0, 1000.0, doc="|jerk| above this is penalised in the comfort term as |a| "
+                                                   "above comfort_accel is, m/s^3 (0 = off, the paper's term)")
     speed_min: float = _f(0.0, 0.0, 100.0, doc="lower speed bound of the efficiency terms (upper: road.speed_limit), m/s")
     lateral_min: float = _f(0.5, 0.0, 100.0, lo_open=True, doc="floor of the lateral distance in -threshold/D, m")
     collision_penalty: float = _f(0.0, 0.0, 1e6, doc="extra, unsquashed penalty in the step an agent collides "
@@ -215,6 +217,10 @@ class AgentConfig:
     multi_pass: bool = _f(False, doc="MP-DQN Q-network")
     shield: bool = _f(False, doc="safety shield: lane changes and accelerations kept collision-free under "
                                  "emergency braking (zmerge_jax/actions.py); off = the paper's profiler")
+    cap_idm_accel: bool = _f(False, doc="the AVs' own car-following maximum acceleration (IDM a, SUMO's AV vType "
+                                        "accel) is min(driver.accel, accel_max), not driver.accel: keep, gap and "
+                                        "lane changes then stay within accelerate's range (types.av_accel; "
+                                        "docs/model.md; docs/results.md, ablation)")
     mask_infeasible: bool = _f(False, doc="the greedy choice, the exploring choice and the Double target's argmax "
                                           "skip the lane changes the action profiler would refuse, read from the "
                                           "same observation (actions.feasible_kinds; docs/results.md, ablation)")

@@ -135,7 +135,7 @@ class MergeEnv:
         agents = state.agents
         neighbours = neighbour_slots(self.sim.layout, new_sim.vehicles, new_sim.sorted_keys)
         reward, terms = self._reward(params, new_sim, events, neighbours[0], neighbours[1],
-                                     None if road is None else road[1])
+                                     None if road is None else road[1], prev_accel=state.sim.vehicles.accel)
         reward = jnp.where(agents, reward, 0.0)
         terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
         # An agent's episode ends when its vehicle exits or collides, or (baseline-3) leaves the zone where it acts.
@@ -172,9 +172,10 @@ class MergeEnv:
         )
         return obs_out, next_state, reward, done, info
 
-    def _reward(self, params: SimParams, sim_state: SimState, events, lead, foll, mean_speed=None):
+    def _reward(self, params: SimParams, sim_state: SimState, events, lead, foll, mean_speed=None, prev_accel=None):
         """Rewards on the state after the step; ``lead``/``foll`` are its own-lane neighbours, ``mean_speed`` the
-        road's (``road_mean_speed``, computed here if None)."""
+        road's (``road_mean_speed``, computed here if None), ``prev_accel`` the slots' acceleration of the step
+        before (the jerk of ``reward.comfort_jerk``; an agent's slot holds its own vehicle in both states)."""
         veh = sim_state.vehicles
         d = params.driver
         li, fi = jnp.maximum(lead.slot, 0), jnp.maximum(foll.slot, 0)
@@ -189,7 +190,8 @@ class MergeEnv:
             v=veh.v, accel=veh.accel, x=veh.x, lane=veh.lane, collided=events.collided, changed_lane=changed,
             leader_gap=leader_gap, leader_speed=take(veh.v, li), has_leader=lead.exists,
             lateral_gap=jnp.where(changed, lateral, jnp.inf), mean_speed=mean_speed,
-            queue_premerge=q_pre.astype(jnp.float32), queue_accel=q_acc.astype(jnp.float32))
+            queue_premerge=q_pre.astype(jnp.float32), queue_accel=q_acc.astype(jnp.float32),
+            prev_accel=prev_accel, step_length=params.sim.step_length)
         return compute_reward(params.reward, params.road, inputs)
 
 

@@ -29,7 +29,9 @@ are marked *choice*):
   steps; D is floored at ``lateral_min`` so the penalty stays bounded (-threshold / lateral_min at
   worst) instead of diverging at D -> 0;
   0 otherwise.
-- comfort = -(|a| - ``comfort_accel``) / |a| if |a| > ``comfort_accel``, else 0 (in [-1, 0)).
+- comfort = -(|a| - ``comfort_accel``) / |a| if |a| > ``comfort_accel``, else 0 (in [-1, 0)); with
+  ``comfort_jerk`` > 0 (not the paper's: off by default) plus the same of the jerk, -(|j| - ``comfort_jerk``) / |j|
+  above ``comfort_jerk``, j = (a - a of the step before) / dt.
 - queue = -log10(1 + Q_pre + Q_acc), the same for every agent.
   *choice*: the paper's -log10(Q) is undefined at Q = 0 and positive below Q = 1; the shift by 1
   makes an empty road exactly 0 and the penalty monotone in the queue.
@@ -78,6 +80,8 @@ class RewardInputs(NamedTuple):
     mean_speed: jax.Array     # () m/s, mean speed of all vehicles on the segment
     queue_premerge: jax.Array  # () vehicles, mainline queue in the pre-merging zone
     queue_accel: jax.Array    # () vehicles, queue on the acceleration lane
+    prev_accel: jax.Array | None = None  # (N,) m/s^2, realised in the step before (for the jerk; None: no jerk term)
+    step_length: float | jax.Array = 1.0  # () s, the step (jerk = (accel - prev_accel) / step_length)
 
 
 def _efficiency_reward(p: RewardParams, road: RoadParams, v: jax.Array, mean_speed: jax.Array) -> jax.Array:
@@ -119,12 +123,22 @@ def _safety_reward(p: RewardParams, inp: RewardInputs) -> jax.Array:
                                jnp.where(lateral_penalised, lateral_penalty, 0.0)))
 
 
-def _comfort_reward(p: RewardParams, accel: jax.Array) -> jax.Array:
-    """(N,) in (-1, 0]: -(|a| - a_max) / |a| above the comfort threshold a_max; accel (N,) m/s^2."""
-    abs_accel = jnp.abs(accel)
-    penalised = abs_accel > p.comfort_accel
-    safe_abs_accel = jnp.where(penalised, abs_accel, 1.0)
-    return jnp.where(penalised, -(safe_abs_accel - p.comfort_accel) / safe_abs_accel, 0.0)
+def _above(value: jax.Array, threshold) -> jax.Array:
+    """(N,) in (-1, 0]: -(|value| - threshold) / |value| where |value| > threshold, else 0."""
+    abs_value = jnp.abs(value)
+    penalised = abs_value > threshold
+    safe_abs = jnp.where(penalised, abs_value, 1.0)
+    return jnp.where(penalised, -(safe_abs - threshold) / safe_abs, 0.0)
+
+
+def _comfort_reward(p: RewardParams, inp: RewardInputs) -> jax.Array:
+    """(N,) in (-1, 0]: -(|a| - a_max) / |a| above the comfort threshold a_max; with ``comfort_jerk`` > 0 and a
+    ``prev_accel``, plus the same of the jerk above ``comfort_jerk`` (then in (-2, 0])."""
+    comfort = _above(inp.accel, p.comfort_accel)
+    if inp.prev_accel is None:
+        return comfort
+    jerk = (inp.accel - inp.prev_accel) / inp.step_length
+    return comfort + jnp.where(p.comfort_jerk > 0.0, _above(jerk, p.comfort_jerk), 0.0)
 
 
 def _queue_reward(queue_premerge: jax.Array, queue_accel: jax.Array) -> jax.Array:
@@ -156,7 +170,7 @@ def reward_terms(p: RewardParams, road: RoadParams, inp: RewardInputs) -> dict[s
     terms = dict(
         efficiency=_efficiency_reward(p, road, inp.v, inp.mean_speed),
         safety=_safety_reward(p, inp),
-        comfort=_comfort_reward(p, inp.accel),
+        comfort=_comfort_reward(p, inp),
         queue=_queue_reward(inp.queue_premerge, inp.queue_accel),
         deadlock=_deadlock_reward(road, inp.x, inp.lane),
         lane_change=_lane_change_reward(inp.changed_lane),

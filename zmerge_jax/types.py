@@ -61,7 +61,8 @@ class DriverParams:
     overtake_right: jax.Array              # () 0/1
     congested_speed: jax.Array             # m/s
     sigma: jax.Array                       # () Krauss dawdling (driver.model=krauss)
-    av_accel_max: jax.Array                # () m/s^2 agent.accel_max: caps the AVs' own accel (av_accel)
+    av_accel_max: jax.Array                # () m/s^2 caps the AVs' own accel (av_accel): agent.accel_max, inf when
+                                           # agent.cap_idm_accel is off
 
     def of_vehicles(self, is_av):
         """These parameters with ``accel`` per vehicle slot: ``av_accel`` where ``is_av``, else ``accel``.
@@ -70,8 +71,15 @@ class DriverParams:
         return self.replace(accel=jnp.where(is_av, av_accel(self.accel, self.av_accel_max), self.accel))
 
 
+def av_accel_cap(cfg: Config) -> float:
+    """What caps the AVs' own acceleration (``av_accel``): ``agent.accel_max`` with ``agent.cap_idm_accel``, else
+    nothing (inf)."""
+    return cfg.agent.accel_max if cfg.agent.cap_idm_accel else float("inf")
+
+
 def av_accel(driver_accel, accel_max, xp=jnp):
-    """The AVs' own maximum acceleration (IDM ``a``, SUMO vType ``accel``): ``min(driver.accel, agent.accel_max)``.
+    """The AVs' own maximum acceleration (IDM ``a``, SUMO vType ``accel``): ``min(driver.accel, accel_max)``,
+    ``accel_max`` being ``av_accel_cap`` (agent.accel_max with agent.cap_idm_accel, else inf).
 
     One definition for both simulators: the fast one per slot (``DriverParams.of_vehicles``), the SUMO twin for
     the AV vType (``xp=numpy``, so that the float64 configured value is written unchanged)."""
@@ -103,6 +111,7 @@ class RewardParams:
     ttc_threshold: jax.Array      # s
     lateral_threshold: jax.Array  # m
     comfort_accel: jax.Array      # m/s^2
+    comfort_jerk: jax.Array       # m/s^3 (0: no jerk term)
     speed_min: jax.Array          # m/s
     lateral_min: jax.Array        # m
     collision_penalty: jax.Array  # () added unsquashed in a collision step
@@ -143,7 +152,7 @@ def make_params(cfg: Config) -> SimParams:
         road=RoadParams(**_leafs_from(cfg.road, RoadParams, extra=dict(ramp_start=cfg.road.ramp_start))),
         traffic=TrafficParams(**_leafs_from(cfg.traffic, TrafficParams)),
         driver=DriverParams(**_leafs_from(cfg.surrogate.apply(cfg.driver), DriverParams,
-                                          extra=dict(av_accel_max=cfg.agent.accel_max))),
+                                          extra=dict(av_accel_max=av_accel_cap(cfg)))),
         sim=SimStepParams(**_leafs_from(cfg.sim, SimStepParams)),
         metrics=MetricsParams(**_leafs_from(cfg.metrics, MetricsParams)),
         reward=RewardParams(**_leafs_from(cfg.reward, RewardParams)),

@@ -4,6 +4,7 @@
 seed: 0
 reward:
   collision_penalty: 30.0
+  comfort_jerk: 2.0         # |jerk| above 2 m/s^3 priced in the comfort term (docs/results.md, Ablation: comfort)
 agent:
   hidden: [128, 128]
   multi_pass: false

@@ -52,6 +52,7 @@ class MergeEnv:
     rsu_period_steps: int
     latency_steps: int
     lossy_v2x: bool = True  # static: draw packet losses (False when the configured loss is 0)
+    jerk_reward: bool = False  # static: reward.comfort_jerk > 0 compiles the comfort term's jerk part in
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["MergeEnv", SimParams]:
@@ -60,7 +61,8 @@ class MergeEnv:
         env = cls(sim=sim, spec=method_spec(cfg.env.method),
                   limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max, a.shield),
                   episode_steps=cfg.env.episode_steps, rsu_period_steps=cfg.v2x.rsu_period_steps,
-                  latency_steps=cfg.v2x.latency_steps, lossy_v2x=cfg.v2x.packet_loss > 0)
+                  latency_steps=cfg.v2x.latency_steps, lossy_v2x=cfg.v2x.packet_loss > 0,
+                  jerk_reward=cfg.reward.comfort_jerk > 0)
         return env, make_params(cfg)
 
     @property
@@ -135,7 +137,8 @@ class MergeEnv:
         agents = state.agents
         neighbours = neighbour_slots(self.sim.layout, new_sim.vehicles, new_sim.sorted_keys)
         reward, terms = self._reward(params, new_sim, events, neighbours[0], neighbours[1],
-                                     None if road is None else road[1], prev_accel=state.sim.vehicles.accel)
+                                     None if road is None else road[1],
+                                     prev_accel=state.sim.vehicles.accel if self.jerk_reward else None)
         reward = jnp.where(agents, reward, 0.0)
         terms = {k: jnp.where(agents, v, 0.0) for k, v in terms.items()}
         # An agent's episode ends when its vehicle exits or collides, or (baseline-3) leaves the zone where it acts.

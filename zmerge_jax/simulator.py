@@ -41,6 +41,7 @@ class Simulator:
     driver_model: str = "idm"   # driver.model: the human drivers' car following (idm | krauss)
     depart_speed: str = "max"   # traffic.depart_speed: insertion at the highest safe speed or only at the desired one
     accel_slots: int = 0    # vehicles the acceleration lane holds at most (strategic.accel_lane_capacity; 0: all slots)
+    cap_av_accel: bool = False  # agent.cap_idm_accel: the AVs' own car following takes types.av_accel (plan_speeds)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
@@ -49,6 +50,7 @@ class Simulator:
                   small_view_slots=c.small_view_slots,
                   view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs,
                   driver_model=cfg.driver.model, depart_speed=cfg.traffic.depart_speed,
+                  cap_av_accel=cfg.agent.cap_idm_accel,
                   accel_slots=strategic.accel_lane_capacity(cfg.road.accel_lane_end - cfg.road.merge_start,
                                                             cfg.surrogate.apply(cfg.driver).length))
         if cfg.road.length + 50.0 > sim.layout.max_x:
@@ -122,7 +124,9 @@ class Simulator:
         layout = self.layout
         v, x, lane = veh.v, veh.x, veh.lane
         v0 = idm.desired_speed(d, road.speed_limit)
-        d_own = d.of_vehicles(veh.is_av)  # a vehicle's own car-following terms: the AVs' accel is av_accel
+        # a vehicle's own car-following terms: with agent.cap_idm_accel the AVs' accel is av_accel (static: off, the
+        # program is the one without it)
+        d_own = d.of_vehicles(veh.is_av) if self.cap_av_accel else d
 
         lead, foll, l_lead, l_foll = lane_neighbours(layout, sorted_keys, (1,))
         free = idm.free_term(d, v, v0)

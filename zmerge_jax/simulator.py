@@ -41,6 +41,7 @@ class Simulator:
     driver_model: str = "idm"   # driver.model: the human drivers' car following (idm | krauss)
     depart_speed: str = "max"   # traffic.depart_speed: insertion at the highest safe speed or only at the desired one
     accel_slots: int = 0    # vehicles the acceleration lane holds at most (strategic.accel_lane_capacity; 0: all slots)
+    cap_av_accel: bool = False  # agent.cap_idm_accel: the AVs' own car following takes types.av_accel (plan_speeds)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
@@ -49,6 +50,7 @@ class Simulator:
                   small_view_slots=c.small_view_slots,
                   view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs,
                   driver_model=cfg.driver.model, depart_speed=cfg.traffic.depart_speed,
+                  cap_av_accel=cfg.agent.cap_idm_accel,
                   accel_slots=strategic.accel_lane_capacity(cfg.road.accel_lane_end - cfg.road.merge_start,
                                                             cfg.surrogate.apply(cfg.driver).length))
         if cfg.road.length + 50.0 > sim.layout.max_x:
@@ -122,6 +124,9 @@ class Simulator:
         layout = self.layout
         v, x, lane = veh.v, veh.x, veh.lane
         v0 = idm.desired_speed(d, road.speed_limit)
+        # a vehicle's own car-following terms: with agent.cap_idm_accel the AVs' accel is av_accel (static: off, the
+        # program is the one without it)
+        d_own = d.of_vehicles(veh.is_av) if self.cap_av_accel else d
 
         lead, foll, l_lead, l_foll = lane_neighbours(layout, sorted_keys, (1,))
         free = idm.free_term(d, v, v0)
@@ -138,13 +143,13 @@ class Simulator:
 
         def follow_speed(v_ego, gap, v_leader, has_leader, s0, free_ego):
             if use_krauss:
-                return krauss.follow_speed(d, v_ego, gap, v_leader, has_leader, s0, dt)
-            return idm.follow_speed(d, v_ego, gap, v_leader, has_leader, v0, s0, dt, free_ego)
+                return krauss.follow_speed(d_own, v_ego, gap, v_leader, has_leader, s0, dt)
+            return idm.follow_speed(d_own, v_ego, gap, v_leader, has_leader, v0, s0, dt, free_ego)
 
         v_follow = follow_speed(v, gap_to(lead), speed_of(lead), lead.exists, veh.min_gap, free)
         lane_end = road.accel_lane_end - x
-        v_stop = jnp.where(lane == 0, krauss.stop_speed(d, v, lane_end, dt) if use_krauss
-                           else idm.stop_speed(d, v, lane_end, v0, dt, free), jnp.inf)
+        v_stop = jnp.where(lane == 0, krauss.stop_speed(d_own, v, lane_end, dt) if use_krauss
+                           else idm.stop_speed(d_own, v, lane_end, v0, dt, free), jnp.inf)
         comfortable = v - d.decel * dt
 
         # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
@@ -155,9 +160,9 @@ class Simulator:
 
         v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
         if use_krauss:
-            v_next = krauss.finalize_speed(d, v, v_safe, v0, dt, key)
+            v_next = krauss.finalize_speed(d_own, v, v_safe, v0, dt, key)
         else:
-            v_next = idm.finalize_speed(d, v, v_safe, v0, dt)
+            v_next = idm.finalize_speed(d_own, v, v_safe, v0, dt)
         # LC2013 speed advice of the last lane-change phase (mergers and their neighbours; dynamics/strategic.py)
         v_next = strategic.patch_speed(d, v_next, veh.lc_advice)
         v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)

@@ -8,6 +8,8 @@ For each configuration (default: the paper's and the fast one), in one process:
 - *gradient steps alone*: ``PDQN.update`` in a ``lax.scan`` on batches from that buffer: gradient steps/s
   and their FLOP rate (dense-layer multiply-adds of all forward and backward passes, counted from the
   layer sizes);
+- *ratio*: gradient steps/s in training over gradient steps/s alone (timed interleaved, best of ``--repeat``
+  each): the learner's share of a training step (issue 15's goal: >= 0.8 at configs/fast.yaml);
 - *reference*: a jitted float32 matrix product (``--matmul`` square) in the same process: the machine's
   matrix-multiply rate; the ratio is the achieved share;
 - *training seeds* (``--seeds S`` > 1): S training runs as one compiled program (``jax.vmap`` of the chunk over
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -62,30 +65,51 @@ def matmul_rate(n: int, repeat: int) -> float:
     return 2.0 * n ** 3 / dt
 
 
-def bench_config(path: str, overrides: list[str], warm_chunks: int, update_steps: int, repeat: int) -> dict:
-    cfg = load_config(path, overrides)
-    t = cfg.train
-    trainer = Trainer(cfg)
+def warm_state(trainer: Trainer, warm_chunks: int):
+    """A training state past ``learning_starts`` after at least ``warm_chunks`` chunks (all compiled)."""
     ts = trainer.init(jax.random.PRNGKey(0))
-    while int(ts.buffer.size) < t.learning_starts or warm_chunks > 0:  # fill the buffer, compile
+    while int(ts.buffer.size) < trainer.cfg.train.learning_starts or warm_chunks > 0:  # fill the buffer, compile
         ts, _ = trainer.run_chunk(ts)
         warm_chunks -= 1
-    dt_chunk, (_, series) = time_call(trainer.run_chunk, ts, repeat=repeat)
-    transitions = float(np.sum(series["transitions"]))
+    return ts
+
+
+def gradient_steps_alone(trainer: Trainer, ts, update_steps: int, repeat: int) -> float:
+    """Gradient steps/s of ``PDQN.update`` in a ``lax.scan`` on batches from ``ts``'s buffer."""
+    t = trainer.cfg.train
 
     def updates(learner, key):
         def one(lrn, k):
             return trainer.agent.update(lrn, buffer_sample(ts.buffer, k, t.batch_size))
         return jax.lax.scan(one, learner, jax.random.split(key, update_steps))
 
-    dt_upd, _ = time_call(jax.jit(updates), ts.learner, jax.random.PRNGKey(3), repeat=repeat)
+    dt, _ = time_call(jax.jit(updates), ts.learner, jax.random.PRNGKey(3), repeat=repeat)
+    return update_steps / dt
+
+
+def bench_config(path: str, overrides: list[str], warm_chunks: int, update_steps: int, repeat: int) -> dict:
+    """Training (``run_chunk``) and the gradient step alone, interleaved ``repeat`` times (best of each), so
+    that a change of the machine's load hits both: their ratio is the learner's share of a training step."""
+    cfg = load_config(path, overrides)
+    t = cfg.train
+    trainer = Trainer(cfg)
+    ts = warm_state(trainer, warm_chunks)
+    dt_chunk, alone, transitions = float("inf"), 0.0, 0.0
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        _, series = jax.block_until_ready(trainer.run_chunk(ts))  # compiled in ``warm_state``
+        dt = time.perf_counter() - t0
+        if dt < dt_chunk:
+            dt_chunk, transitions = dt, float(np.sum(series["transitions"]))
+        alone = max(alone, gradient_steps_alone(trainer, ts, update_steps, 1))
     flops = update_flops(cfg.agent.hidden, t.batch_size, cfg.agent.multi_pass)
+    train_grad = t.chunk_steps * t.updates_per_step / dt_chunk
     return dict(config=path, overrides=overrides, num_envs=t.num_envs, hidden=list(cfg.agent.hidden),
                 multi_pass=cfg.agent.multi_pass, batch=t.batch_size, updates_per_step=t.updates_per_step,
                 chunk_steps=t.chunk_steps, transitions_per_s=transitions / dt_chunk,
-                env_steps_per_s=t.chunk_steps / dt_chunk, train_gradient_steps_per_s=t.chunk_steps * t.updates_per_step / dt_chunk,
-                gradient_steps_per_s=update_steps / dt_upd, update_gflop=flops / 1e9,
-                update_gflops_per_s=flops * update_steps / dt_upd / 1e9)
+                env_steps_per_s=t.chunk_steps / dt_chunk, train_gradient_steps_per_s=train_grad,
+                gradient_steps_per_s=alone, ratio=train_grad / alone, update_gflop=flops / 1e9,
+                update_gflops_per_s=flops * alone / 1e9)
 
 
 def bench_seeds(path: str, overrides: list[str], seeds: int, repeat: int) -> dict:
@@ -149,7 +173,8 @@ def main(argv=None):
                   f"({row['env_steps_per_s']:.0f} env steps/s x {row['num_envs']} envs, "
                   f"{row['train_gradient_steps_per_s']:.0f} gradient steps/s in training); "
                   f"gradient steps alone {row['gradient_steps_per_s']:.0f}/s = {row['update_gflops_per_s']:.1f} GFLOP/s "
-                  f"= {100 * row['matmul_share']:.1f} % of the {rate / 1e9:.1f} GFLOP/s matmul rate")
+                  f"= {100 * row['matmul_share']:.1f} % of the {rate / 1e9:.1f} GFLOP/s matmul rate; "
+                  f"ratio (gradient steps/s in training / alone) {row['ratio']:.2f}")
     if args.json:
         print(json.dumps(dict(machine=machine(), devices=len(jax.devices()), rows=rows, seeds=seed_rows), indent=2))
 

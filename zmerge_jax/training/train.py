@@ -140,14 +140,23 @@ class Trainer:
         return obs2, env_state2, reward, done, info, packed, metrics
 
     def _updates(self, learner: Learner, buffer: ReplayBuffer, key):
+        """``updates_per_step`` gradient steps on batches from ``buffer`` once it holds ``learning_starts``.
+
+        With ``train.update_before_add`` the batches are drawn before the ``lax.cond`` (the same draws: one key
+        per gradient step), so nothing inside it reads the buffer that the step's ``buffer_add`` then updates
+        in place."""
         t = self.cfg.train
+        keys = jax.random.split(key, t.updates_per_step)
 
         def one(lrn, k):
             return self.agent.update(lrn, buffer_sample(buffer, k, t.batch_size))
 
+        def one_drawn(lrn, batch):
+            return self.agent.update(lrn, batch)
+
         def run(args):
-            lrn, k = args
-            lrn, info = jax.lax.scan(one, lrn, jax.random.split(k, t.updates_per_step))
+            lrn, xs = args
+            lrn, info = jax.lax.scan(one_drawn if t.update_before_add else one, lrn, xs)
             return lrn, {name: jnp.mean(v) for name, v in info.items()}
 
         def skip(args):
@@ -156,11 +165,13 @@ class Trainer:
         if t.updates_per_step == 0:
             return skip((learner, key)) + (jnp.bool_(False),)
         ready = buffer.size >= t.learning_starts
-        learner, info = jax.lax.cond(ready, run, skip, (learner, key))
+        xs = jax.vmap(lambda k: buffer_sample(buffer, k, t.batch_size))(keys) if t.update_before_add else keys
+        learner, info = jax.lax.cond(ready, run, skip, (learner, xs))
         return learner, info, ready
 
     def train_step(self, ts: TrainState, _=None):
-        """One vectorised environment step, its transitions stored, then the gradient steps."""
+        """One vectorised environment step, its transitions stored, then the gradient steps (on the buffer before
+        this step's transitions with ``train.update_before_add``)."""
         t = self.cfg.train
         key, k_act, k_env, k_upd = jax.random.split(ts.key, 4)
         k_params = jax.random.fold_in(k_env, 1)
@@ -180,8 +191,12 @@ class Trainer:
         transitions = Transition(obs=obs_rows, kind=kind_rows, x=x_rows, reward=flat(reward), next_obs=flat(next_obs),
                                  terminal=flat(done), vehicle_id=flat(info["vehicle_id"]),
                                  next_vehicle_id=flat(info["sim_state"].vehicles.vehicle_id))
-        buffer = buffer_add(ts.buffer, transitions, valid)
-        learner, upd, ready = self._updates(lrn, buffer, k_upd)
+        if t.update_before_add:  # independent of this step's environments: XLA may run both at once
+            learner, upd, ready = self._updates(lrn, ts.buffer, k_upd)
+            buffer = buffer_add(ts.buffer, transitions, valid)
+        else:
+            buffer = buffer_add(ts.buffer, transitions, valid)
+            learner, upd, ready = self._updates(lrn, buffer, k_upd)
         metrics.update(upd, epsilon=eps, buffer_size=buffer.size, learning=ready,
                        transitions=jnp.sum(valid))
         env_params = ts.env_params

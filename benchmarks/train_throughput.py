@@ -17,6 +17,7 @@ For each configuration (default: the paper's and the fast one), in one process:
   their ratio (the choice of ``zmerge reproduce``, docs/reproduction.md).
 
     python benchmarks/train_throughput.py [--configs configs/paper.yaml configs/fast.yaml] [--seeds 3] [--json]
+        [--variant KEY=VALUE,...] [--roots /tmp/ref .]     # cases / checkouts side by side, interleaved
 """
 from __future__ import annotations
 
@@ -35,11 +36,9 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim_throughput import machine, time_call  # noqa: E402
-from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.methods import NUM_ACTIONS  # noqa: E402
-from zmerge_jax.training.buffer import buffer_sample  # noqa: E402
 from zmerge_jax.networks import NUM_PARAMS  # noqa: E402
-from zmerge_jax.training.train import Trainer  # noqa: E402
+from zmerge_jax.training.train import Trainer  # noqa: E402  (type of ``warm_state``'s argument)
 from zmerge_jax.v2x import OBS_DIM  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,45 +76,66 @@ def warm_state(trainer: Trainer, warm_chunks: int):
 def gradient_steps_alone(trainer: Trainer, ts, update_steps: int, repeat: int) -> float:
     """Gradient steps/s of ``PDQN.update`` in a ``lax.scan`` on batches from ``ts``'s buffer."""
     t = trainer.cfg.train
+    sample = sys.modules[type(trainer).__module__].buffer_sample  # the trainer's own checkout's
 
     def updates(learner, key):
         def one(lrn, k):
-            return trainer.agent.update(lrn, buffer_sample(ts.buffer, k, t.batch_size))
+            return trainer.agent.update(lrn, sample(ts.buffer, k, t.batch_size))
         return jax.lax.scan(one, learner, jax.random.split(key, update_steps))
 
     dt, _ = time_call(jax.jit(updates), ts.learner, jax.random.PRNGKey(3), repeat=repeat)
     return update_steps / dt
 
 
-def bench_config(path: str, overrides: list[str], warm_chunks: int, update_steps: int, repeat: int) -> dict:
-    """Training (``run_chunk``) and the gradient step alone, interleaved ``repeat`` times (best of each), so
-    that a change of the machine's load hits both: their ratio is the learner's share of a training step."""
-    cfg = load_config(path, overrides)
-    t = cfg.train
-    trainer = Trainer(cfg)
-    ts = warm_state(trainer, warm_chunks)
-    dt_chunk, alone, transitions = float("inf"), 0.0, 0.0
+def load_checkout(root: str):
+    """(load_config, Trainer) of the checkout at ``root``, its own ``zmerge_jax`` modules (as
+    ``step_versions.py``); the modules of an earlier call are dropped first."""
+    for m in [m for m in sys.modules if m == "zmerge_jax" or m.startswith("zmerge_jax.")]:
+        del sys.modules[m]
+    sys.path.insert(0, root)
+    try:
+        import zmerge_jax
+        from zmerge_jax.config import load_config as load
+        from zmerge_jax.training.train import Trainer as trainer_cls
+        assert Path(zmerge_jax.__file__).resolve().is_relative_to(root), f"{zmerge_jax.__file__} is not under {root}"
+    finally:
+        sys.path.remove(root)
+    return load, trainer_cls
+
+
+def bench_configs(cases, warm_chunks: int, update_steps: int, repeat: int) -> list[dict]:
+    """Training (``run_chunk``) and the gradient step alone of every case ``(label, Trainer)``, interleaved
+    over ``repeat`` rounds (best of each), so that a change of the machine's load hits all of them: a case's
+    ratio is the learner's share of its training step."""
+    states = [warm_state(trainer, warm_chunks) for _, trainer in cases]
+    best = [dict(chunk=float("inf"), alone=0.0, transitions=0.0) for _ in cases]
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        _, series = jax.block_until_ready(trainer.run_chunk(ts))  # compiled in ``warm_state``
-        dt = time.perf_counter() - t0
-        if dt < dt_chunk:
-            dt_chunk, transitions = dt, float(np.sum(series["transitions"]))
-        alone = max(alone, gradient_steps_alone(trainer, ts, update_steps, 1))
-    flops = update_flops(cfg.agent.hidden, t.batch_size, cfg.agent.multi_pass)
-    train_grad = t.chunk_steps * t.updates_per_step / dt_chunk
-    return dict(config=path, overrides=overrides, num_envs=t.num_envs, hidden=list(cfg.agent.hidden),
-                multi_pass=cfg.agent.multi_pass, batch=t.batch_size, updates_per_step=t.updates_per_step,
-                chunk_steps=t.chunk_steps, transitions_per_s=transitions / dt_chunk,
-                env_steps_per_s=t.chunk_steps / dt_chunk, train_gradient_steps_per_s=train_grad,
-                gradient_steps_per_s=alone, ratio=train_grad / alone, update_gflop=flops / 1e9,
-                update_gflops_per_s=flops * alone / 1e9)
+        for (_, trainer), ts, b in zip(cases, states, best):
+            t0 = time.perf_counter()
+            _, series = jax.block_until_ready(trainer.run_chunk(ts))  # compiled in ``warm_state``
+            dt = time.perf_counter() - t0
+            if dt < b["chunk"]:
+                b.update(chunk=dt, transitions=float(np.sum(series["transitions"])))
+            b["alone"] = max(b["alone"], gradient_steps_alone(trainer, ts, update_steps, 1))
+    rows = []
+    for (label, trainer), b in zip(cases, best):
+        cfg = trainer.cfg
+        t = cfg.train
+        flops = update_flops(cfg.agent.hidden, t.batch_size, cfg.agent.multi_pass)
+        train_grad = t.chunk_steps * t.updates_per_step / b["chunk"]
+        rows.append(dict(case=label, num_envs=t.num_envs, hidden=list(cfg.agent.hidden),
+                         multi_pass=cfg.agent.multi_pass, batch=t.batch_size, updates_per_step=t.updates_per_step,
+                         chunk_steps=t.chunk_steps, transitions_per_s=b["transitions"] / b["chunk"],
+                         env_steps_per_s=t.chunk_steps / b["chunk"], train_gradient_steps_per_s=train_grad,
+                         gradient_steps_per_s=b["alone"], ratio=train_grad / b["alone"], update_gflop=flops / 1e9,
+                         update_gflops_per_s=flops * b["alone"] / 1e9))
+    return rows
 
 
-def bench_seeds(path: str, overrides: list[str], seeds: int, repeat: int) -> dict:
+def bench_seeds(load, trainer_cls, path: str, overrides: list[str], seeds: int, repeat: int) -> dict:
     """``seeds`` training runs vmapped as one program against the same runs one after the other (same process)."""
-    cfg = load_config(path, overrides)
-    trainer = Trainer(cfg)
+    cfg = load(path, overrides)
+    trainer = trainer_cls(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     states = [trainer.init(k) for k in keys]
     init_v, chunk_v = jax.jit(jax.vmap(trainer._init)), jax.jit(jax.vmap(trainer._run_chunk))
@@ -150,31 +170,49 @@ def main(argv=None):
     parser.add_argument("--host-devices", type=int, default=1)
     parser.add_argument("--seeds", type=int, default=3, help="training seeds vmapped vs one after the other (1: skip)")
     parser.add_argument("--no-single", action="store_true", help="only the training-seeds comparison")
+    parser.add_argument("--variant", dest="variants", action="append", default=None, metavar="KEY=VALUE[,KEY=VALUE]",
+                        help="a case on top of --set (repeatable; default: one case without extra settings)")
+    parser.add_argument("--roots", nargs="+", default=[str(ROOT)],
+                        help="checkouts to compare in this process (their own zmerge_jax and configs/)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    args.variants = args.variants or [""]
     rate = matmul_rate(args.matmul, args.repeat)
     rows, seed_rows = [], []
-    for path in args.configs:
-        if args.seeds > 1:
-            sr = bench_seeds(path, args.overrides, args.seeds, args.repeat)
-            seed_rows.append(sr)
+    cases = []
+    for root in args.roots:
+        root = str(Path(root).resolve())
+        load, trainer_cls = load_checkout(root)
+        for path in args.configs:
+            path = str(Path(root) / "configs" / Path(path).name) if args.roots != [str(ROOT)] else path
+            if args.seeds > 1:
+                sr = bench_seeds(load, trainer_cls, path, args.overrides, args.seeds, args.repeat)
+                seed_rows.append(sr)
+                if not args.json:
+                    print(f"{Path(path).name}: {args.seeds} training seeds as one vmapped program "
+                          f"{sr['vmapped_transitions_per_s']:,.0f} agent transitions/s, one after the other "
+                          f"{sr['sequential_transitions_per_s']:,.0f}/s: ratio {sr['ratio']:.2f}")
+            for variant in args.variants:
+                extra = [v for v in variant.split(",") if v]
+                try:
+                    cfg = load(path, args.overrides + extra)
+                except Exception as e:  # noqa: BLE001  (a setting this checkout does not have)
+                    print(f"{root}: {Path(path).name} {variant}: skipped ({e})")
+                    continue
+                label = f"{'' if len(args.roots) == 1 else root + ': '}{Path(path).name} {' '.join(extra)}".strip()
+                cases.append((label, trainer_cls(cfg)))
+    if not args.no_single:
+        for row in bench_configs(cases, args.warm_chunks, args.update_steps, args.repeat):
+            row["matmul_gflops_per_s"] = rate / 1e9
+            row["matmul_share"] = row["update_gflops_per_s"] * 1e9 / rate
+            rows.append(row)
             if not args.json:
-                print(f"{Path(path).name}: {args.seeds} training seeds as one vmapped program "
-                      f"{sr['vmapped_transitions_per_s']:,.0f} agent transitions/s, one after the other "
-                      f"{sr['sequential_transitions_per_s']:,.0f}/s: ratio {sr['ratio']:.2f}")
-        if args.no_single:
-            continue
-        row = bench_config(path, args.overrides, args.warm_chunks, args.update_steps, args.repeat)
-        row["matmul_gflops_per_s"] = rate / 1e9
-        row["matmul_share"] = row["update_gflops_per_s"] * 1e9 / rate
-        rows.append(row)
-        if not args.json:
-            print(f"{Path(path).name}: {row['transitions_per_s']:,.0f} agent transitions/s "
-                  f"({row['env_steps_per_s']:.0f} env steps/s x {row['num_envs']} envs, "
-                  f"{row['train_gradient_steps_per_s']:.0f} gradient steps/s in training); "
-                  f"gradient steps alone {row['gradient_steps_per_s']:.0f}/s = {row['update_gflops_per_s']:.1f} GFLOP/s "
-                  f"= {100 * row['matmul_share']:.1f} % of the {rate / 1e9:.1f} GFLOP/s matmul rate; "
-                  f"ratio (gradient steps/s in training / alone) {row['ratio']:.2f}")
+                print(f"{row['case']}: {row['transitions_per_s']:,.0f} agent transitions/s "
+                      f"({row['env_steps_per_s']:.0f} env steps/s x {row['num_envs']} envs, "
+                      f"{row['train_gradient_steps_per_s']:.0f} gradient steps/s in training); "
+                      f"gradient steps alone {row['gradient_steps_per_s']:.0f}/s = {row['update_gflops_per_s']:.1f} GFLOP/s "
+                      f"= {100 * row['matmul_share']:.1f} % of the {rate / 1e9:.1f} GFLOP/s matmul rate; "
+                      f"ratio (gradient steps/s in training / alone) {row['ratio']:.2f}")
     if args.json:
         print(json.dumps(dict(machine=machine(), devices=len(jax.devices()), rows=rows, seeds=seed_rows), indent=2))
 

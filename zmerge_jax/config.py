@@ -245,9 +245,9 @@ class TrainConfig:
                                     "agents beyond it keep")
     learning_starts: int = _f(1_000, 0, 100_000_000, doc="transitions in the buffer before the first gradient step")
     updates_per_step: int = _f(1, 0, 1_000, doc="gradient steps after each environment step")
-    update_before_add: bool = _f(False, doc="a step's gradient steps learn from the buffer as it was before that "
-                                            "step's transitions were added (then they do not wait for the "
-                                            "environment step; docs/training.md)")
+    update_before_add: bool = _f(False, doc="a step's gradient steps learn from batches drawn at the end of the "
+                                            "last step, before that step's transitions were added (then they do "
+                                            "not wait for the environment step; docs/training.md)")
     gamma: float = _f(0.995, 0.0, 1.0)
     lr_actor: float = _f(1e-4, 0.0, 1.0, lo_open=True, doc="Adam learning rate of the parameter actor")
     lr_q: float = _f(1e-4, 0.0, 1.0, lo_open=True, doc="Adam learning rate of the Q-network")

@@ -48,6 +48,7 @@ class TrainState:
     key: jax.Array
     step: jax.Array      # () int32 vectorised environment steps taken
     env_params: SimParams | None = None  # per-environment parameters (leading E axis) under domain randomisation
+    batches: Transition | None = None    # ``train.update_before_add``: the next step's batches (U, B, ...)
 
 
 def epsilon_at(cfg: Config, step):
@@ -120,8 +121,10 @@ class Trainer:
         k_params = jax.random.fold_in(k_env, 1)  # (a derived key: the streams without randomisation stay as they were)
         obs, env_state = self._shard(self._reset_envs(k_env, self.num_envs, self.params))
         buffer = buffer_init(self.cfg.train.buffer_size, OBS_DIM, NUM_PARAMS)
+        batches = self._draw(buffer, jax.random.fold_in(k_run, 1)) if self.cfg.train.update_before_add else None
         return TrainState(learner=self.agent.init(k_learner), buffer=buffer, env_state=env_state, obs=obs,
-                          key=k_run, step=jnp.zeros((), jnp.int32), env_params=self._draw_params(k_params))
+                          key=k_run, step=jnp.zeros((), jnp.int32), env_params=self._draw_params(k_params),
+                          batches=batches)
 
     def _env_step(self, key, env_state, obs, agent_fn, capacity, params, params_batched=False):
         """One step of all environments with ``agent_fn`` acting for the packed agents."""
@@ -139,24 +142,22 @@ class Trainer:
         metrics["agents_dropped"] = jnp.sum(env_state.agents) - jnp.sum(packed[1])
         return obs2, env_state2, reward, done, info, packed, metrics
 
-    def _updates(self, learner: Learner, buffer: ReplayBuffer, key):
-        """``updates_per_step`` gradient steps on batches from ``buffer`` once it holds ``learning_starts``.
-
-        With ``train.update_before_add`` the batches are drawn before the ``lax.cond`` (the same draws: one key
-        per gradient step), so nothing inside it reads the buffer that the step's ``buffer_add`` then updates
-        in place."""
+    def _draw(self, buffer: ReplayBuffer, key):
+        """The batches of one step's gradient steps (leading axis ``updates_per_step``), one key each."""
         t = self.cfg.train
-        keys = jax.random.split(key, t.updates_per_step)
+        return jax.vmap(lambda k: buffer_sample(buffer, k, t.batch_size))(jax.random.split(key, t.updates_per_step))
+
+    def _updates(self, learner: Learner, buffer: ReplayBuffer, key, batches=None):
+        """``updates_per_step`` gradient steps once ``buffer`` holds ``learning_starts`` transitions, on batches
+        drawn from it with ``key`` (in the scan), or on ``batches`` drawn earlier (``train.update_before_add``)."""
+        t = self.cfg.train
 
         def one(lrn, k):
             return self.agent.update(lrn, buffer_sample(buffer, k, t.batch_size))
 
-        def one_drawn(lrn, batch):
-            return self.agent.update(lrn, batch)
-
         def run(args):
             lrn, xs = args
-            lrn, info = jax.lax.scan(one_drawn if t.update_before_add else one, lrn, xs)
+            lrn, info = jax.lax.scan(one if batches is None else self.agent.update, lrn, xs)
             return lrn, {name: jnp.mean(v) for name, v in info.items()}
 
         def skip(args):
@@ -165,13 +166,14 @@ class Trainer:
         if t.updates_per_step == 0:
             return skip((learner, key)) + (jnp.bool_(False),)
         ready = buffer.size >= t.learning_starts
-        xs = jax.vmap(lambda k: buffer_sample(buffer, k, t.batch_size))(keys) if t.update_before_add else keys
+        xs = jax.random.split(key, t.updates_per_step) if batches is None else batches
         learner, info = jax.lax.cond(ready, run, skip, (learner, xs))
         return learner, info, ready
 
     def train_step(self, ts: TrainState, _=None):
-        """One vectorised environment step, its transitions stored, then the gradient steps (on the buffer before
-        this step's transitions with ``train.update_before_add``)."""
+        """One vectorised environment step, its transitions stored, then the gradient steps; with
+        ``train.update_before_add`` those learn from batches drawn at the end of the last step (from the buffer
+        before this step's transitions), so they do not wait for this step's environments."""
         t = self.cfg.train
         key, k_act, k_env, k_upd = jax.random.split(ts.key, 4)
         k_params = jax.random.fold_in(k_env, 1)
@@ -191,9 +193,11 @@ class Trainer:
         transitions = Transition(obs=obs_rows, kind=kind_rows, x=x_rows, reward=flat(reward), next_obs=flat(next_obs),
                                  terminal=flat(done), vehicle_id=flat(info["vehicle_id"]),
                                  next_vehicle_id=flat(info["sim_state"].vehicles.vehicle_id))
-        if t.update_before_add:  # independent of this step's environments: XLA may run both at once
-            learner, upd, ready = self._updates(lrn, ts.buffer, k_upd)
+        batches = ts.batches
+        if t.update_before_add:  # on the batches drawn at the end of the last step: XLA may run them beside the envs
+            learner, upd, ready = self._updates(lrn, ts.buffer, k_upd, ts.batches)
             buffer = buffer_add(ts.buffer, transitions, valid)
+            batches = self._draw(buffer, k_upd)  # the next step's, read after the write (no copy of the buffer)
         else:
             buffer = buffer_add(ts.buffer, transitions, valid)
             learner, upd, ready = self._updates(lrn, buffer, k_upd)
@@ -205,7 +209,7 @@ class Trainer:
             env_params = jax.tree.map(lambda n, o: jnp.where(
                 info["truncated"].reshape(info["truncated"].shape + (1,) * (n.ndim - 1)), n, o), fresh, env_params)
         ts = TrainState(learner=learner, buffer=buffer, env_state=self._shard(env_state2), obs=self._shard(obs2),
-                        key=key, step=ts.step + 1, env_params=env_params)
+                        key=key, step=ts.step + 1, env_params=env_params, batches=batches)
         return ts, metrics
 
     def _run_chunk(self, ts: TrainState):

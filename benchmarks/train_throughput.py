@@ -171,7 +171,8 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, default=3, help="training seeds vmapped vs one after the other (1: skip)")
     parser.add_argument("--no-single", action="store_true", help="only the training-seeds comparison")
     parser.add_argument("--variant", dest="variants", action="append", default=None, metavar="KEY=VALUE[,KEY=VALUE]",
-                        help="a case on top of --set (repeatable; default: one case without extra settings)")
+                        help="a case on top of --set (repeatable; default: one case without extra settings); "
+                             "with --roots, on the last checkout only (the others run the plain case)")
     parser.add_argument("--roots", nargs="+", default=[str(ROOT)],
                         help="checkouts to compare in this process (their own zmerge_jax and configs/)")
     parser.add_argument("--json", action="store_true")
@@ -192,7 +193,7 @@ def main(argv=None):
                     print(f"{Path(path).name}: {args.seeds} training seeds as one vmapped program "
                           f"{sr['vmapped_transitions_per_s']:,.0f} agent transitions/s, one after the other "
                           f"{sr['sequential_transitions_per_s']:,.0f}/s: ratio {sr['ratio']:.2f}")
-            for variant in args.variants:
+            for variant in args.variants if root == str(Path(args.roots[-1]).resolve()) else [""]:
                 extra = [v for v in variant.split(",") if v]
                 try:
                     cfg = load(path, args.overrides + extra)

@@ -214,27 +214,28 @@ def test_jitted_train_step_and_update_trace_once(smoke_trainer):
     assert traces == {"step": 1, "update": 1}
 
 
-def test_update_before_add_learns_from_the_buffer_before_the_step_and_acts_the_same(smoke_trainer):
+def test_update_before_add_learns_from_the_batches_drawn_before_the_step_and_acts_the_same(smoke_trainer):
     from zmerge_jax.config import replace
     from zmerge_jax.training.train import Trainer
     tr = smoke_trainer
     before = Trainer(replace(tr.cfg, train=dict(update_before_add=True)))
     ts, _ = tr.run_chunk(tr.init(jax.random.PRNGKey(4)))  # past learning_starts
-    assert int(ts.buffer.size) >= tr.cfg.train.learning_starts
-    after_add, _ = jax.jit(tr.train_step)(ts)
+    assert ts.batches is None and int(ts.buffer.size) >= tr.cfg.train.learning_starts
+    ts = ts.replace(batches=before._draw(ts.buffer, jax.random.PRNGKey(5)))  # as the last step leaves them
+    after_add, _ = jax.jit(tr.train_step)(ts.replace(batches=None))
     ts1, m = jax.jit(before.train_step)(ts)
     # the same environment step and stored transitions (both act with the learner before the step) ...
     for a, b in zip(jax.tree.leaves((after_add.buffer, after_add.env_state)), jax.tree.leaves((ts1.buffer, ts1.env_state))):
         np.testing.assert_array_equal(a, b)
-    # ... and the gradient step on a batch drawn from the buffer as it was before them, with the step's key
-    k_upd = jax.random.split(ts.key, 4)[3]
-    batch = buffer_sample(ts.buffer, jax.random.split(k_upd, 1)[0], tr.cfg.train.batch_size)
-    expected, info = jax.jit(tr.agent.update)(ts.learner, batch)
+    # ... the gradient step on the batch drawn before the step ...
+    expected, info = jax.jit(tr.agent.update)(ts.learner, jax.tree.map(lambda a: a[0], ts.batches))
     for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(ts1.learner)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(m["q_loss"], info["q_loss"], rtol=1e-6)
-    # (the default's batch holds some of the step's transitions: its gradient step differs)
-    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(after_add.learner.q), jax.tree.leaves(ts1.learner.q)))
+    # ... and the next step's batch drawn from the buffer after it, with this step's key
+    drawn = before._draw(ts1.buffer, jax.random.split(ts.key, 4)[3])
+    for a, b in zip(jax.tree.leaves(drawn), jax.tree.leaves(ts1.batches)):
+        np.testing.assert_array_equal(a, b)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -122,7 +122,7 @@ surrogate:                  # the fast simulator's corrections to driver.* (SUMO
   params: []                # driver.* parameters the fast simulator scales (empty: none)
   scales: []                # one factor > 0 per entry of params
 calibrate:                  # zmerge calibrate: fit surrogate to SUMO (docs/sim2sim.md)
-  params: [lc_assertive, lc_cooperative, lc_cooperative_margin, lc_speed_gain, lc_keep_right]
+  params: [lc_assertive, lc_cooperative, lc_speed_gain]   # those that act on this road (docs/sim2sim.md 4)
   scale_min: 0.1            # smallest scale searched
   scale_max: 10.0           # largest scale searched
   fit_demands: [0.3, 1.0]   # demand factors (x traffic flows) used for fitting

@@ -344,8 +344,8 @@ class CalibrateConfig:
     ``validate_seeds`` at ``fit_demands`` and ``validate_demands``, which it never saw.
     """
 
-    params: tuple = _f(("lc_assertive", "lc_cooperative", "lc_cooperative_margin", "lc_speed_gain", "lc_keep_right"),
-                       doc="driver.* parameters to fit (as surrogate scales)")
+    params: tuple = _f(("lc_assertive", "lc_cooperative", "lc_speed_gain"),
+                       doc="driver.* parameters to fit (as surrogate scales: those that act here, docs/sim2sim.md 4)")
     scale_min: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="smallest scale searched")
     scale_max: float = _f(10.0, 1.0, 1000.0, doc="largest scale searched (and driver.* ranges)")
     fit_demands: tuple = _f((0.3, 1.0), doc="demand factors (x traffic flows) used for fitting")

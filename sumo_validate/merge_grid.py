@@ -6,7 +6,8 @@ Cells: mainline demand ``MAINLINE_FACTORS`` x the config's ``traffic.mainline_fl
 demands ``RAMP_FACTORS`` x ``traffic.ramp_flow``; 300 s from an empty road. SUMO runs every seed of every
 cell through the twin (``sumo_validate.evaluate``, ``trace`` for the merge positions; each cell's seeds are
 kept in ``<out>/sumo/<cell>/`` and a finished seed is not run again); the fast simulator runs ``envs`` roads
-per cell in one compiled call (``zmerge_jax.calibration.simulate``), PRNG seed ``--fast-seed``.
+per cell in one compiled call (``zmerge_jax.calibration.simulate``), PRNG seed ``--fast-seed``, with the
+config's ``surrogate`` (none by default; ``--surrogate configs/calibrated.yaml``: the calibrated one).
 
 Per cell and goal (``GOALS``, docs/sim2sim.md section 6):
 - ramp success within max(10 points, 2 standard errors of SUMO's seed mean); mean |gap| over cells <= 6;
@@ -105,14 +106,15 @@ def sumo_grid(config, seeds, out: Path, grid=None, workers: int = 2, settings: S
 
 
 def fast_grid(cfg: Config, envs: int, seed: int, grid=None) -> dict:
-    """{cell name: traffic_summary (+ stop_share_pct, merge_counts)} of the fast simulator, all cells in one call."""
+    """{cell name: traffic_summary (+ stop_share_pct, merge_counts)} of the fast simulator (with ``cfg``'s
+    ``surrogate``), all cells in one call."""
     import jax
 
     from zmerge_jax.calibration import simulate, stack, traffic_summary
     from zmerge_jax.simulator import Simulator
 
     grid = grid or cells()
-    base = replace(cfg, surrogate=dict(params=[], scales=[]), traffic=dict(penetration_rate=0.0))
+    base = replace(cfg, traffic=dict(penetration_rate=0.0))
     sim, params = Simulator.from_config(base)
     t = params.traffic
     groups = [params.replace(traffic=t.replace(mainline_flow=t.mainline_flow * m, ramp_flow=t.ramp_flow * r))
@@ -300,6 +302,8 @@ def main(argv=None) -> int:
     parser.add_argument("--fast", default=None, help="reuse this fast.json (of the same config) instead of running")
     parser.add_argument("--sumo-only", action="store_true")
     parser.add_argument("--fast-only", action="store_true", help="only the fast simulator (writes fast.json)")
+    parser.add_argument("--surrogate", default=None, metavar="YAML",
+                        help="the fast simulator takes this config's surrogate (e.g. configs/calibrated.yaml)")
     parser.add_argument("--markdown", default=None, help="also write the table here")
     parser.add_argument("--figure", default=None, help="also draw the figure here (png)")
     args = parser.parse_args(argv)
@@ -313,7 +317,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     fast = json.loads(Path(args.fast).read_text()) if args.fast else None
     if fast is None and not args.sumo_only:
-        fast = fast_grid(load_config(args.config), args.envs, args.fast_seed, grid)
+        from zmerge_jax.calibration import calibrated_config
+
+        cfg = load_config(args.config)
+        fast = fast_grid(calibrated_config(args.surrogate, cfg) if args.surrogate else cfg, args.envs, args.fast_seed, grid)
         (out / "fast.json").write_text(json.dumps(fast, indent=2, default=float))
     if args.fast_only:
         return 0

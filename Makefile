@@ -45,7 +45,7 @@ notebooks: install
 	$(PY) notebooks/run.py
 
 lint: install
-	$(VENV)/bin/ruff check --select F,E9 zmerge_jax sumo_validate tests benchmarks
+	$(VENV)/bin/ruff check --select F,E9 zmerge_jax sumo_validate tests benchmarks tools
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py

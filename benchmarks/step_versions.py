@@ -17,25 +17,18 @@ from pathlib import Path
 
 import jax
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _checkout import import_checkout  # noqa: E402
+
 
 def load(root: str):
     """(Simulator, params, ChunkedRollout, view_of) of the checkout at ``root`` (its own ``zmerge_jax`` modules);
     ``view_of(sim, n)`` is ``batching.view_of`` where the checkout has it (issue 16), else ``Simulator.view_of``."""
-    for m in [m for m in sys.modules if m == "zmerge_jax" or m.startswith("zmerge_jax.")]:
-        del sys.modules[m]
-    sys.path.insert(0, root)
-    try:
-        from zmerge_jax.config import load_config
-        from zmerge_jax.rollout import ChunkedRollout
-        from zmerge_jax.simulator import Simulator
-        import zmerge_jax
-        assert Path(zmerge_jax.__file__).resolve().is_relative_to(root), f"{zmerge_jax.__file__} is not under {root}"
-        if (Path(root) / "zmerge_jax" / "batching.py").is_file():
-            from zmerge_jax.batching import view_of
-        else:
-            view_of = Simulator.view_of
-    finally:
-        sys.path.remove(root)
+    names = ["zmerge_jax.config", "zmerge_jax.rollout", "zmerge_jax.simulator"]
+    has_batching = (Path(root) / "zmerge_jax" / "batching.py").is_file()
+    config, rollout, simulator, *batching = import_checkout(root, *names, *(["zmerge_jax.batching"] if has_batching else []))
+    Simulator, ChunkedRollout, load_config = simulator.Simulator, rollout.ChunkedRollout, config.load_config
+    view_of = batching[0].view_of if has_batching else Simulator.view_of
     sim, params = Simulator.from_config(load_config(str(Path(root) / "configs" / "default.yaml"),
                                                     ["traffic.penetration_rate=0.0"]))
     return sim, params, ChunkedRollout, view_of

@@ -17,20 +17,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _checkout import import_checkout  # noqa: E402
+
 
 def run(root: str, overrides: list[str], chunks: int) -> dict:
     """Flat arrays of the final ``TrainState`` and the per-step metrics of the checkout at ``root``."""
-    for m in [m for m in sys.modules if m == "zmerge_jax" or m.startswith("zmerge_jax.")]:
-        del sys.modules[m]
-    sys.path.insert(0, root)
-    try:
-        import zmerge_jax
-        from zmerge_jax.config import load_config
-        from zmerge_jax.training.train import Trainer
-        assert Path(zmerge_jax.__file__).resolve().is_relative_to(root), f"{zmerge_jax.__file__} is not under {root}"
-    finally:
-        sys.path.remove(root)
-    trainer = Trainer(load_config(str(Path(root) / "configs" / "smoke.yaml"), overrides))
+    config, train = import_checkout(root, "zmerge_jax.config", "zmerge_jax.training.train")
+    trainer = train.Trainer(config.load_config(str(Path(root) / "configs" / "smoke.yaml"), overrides))
     ts, series = trainer.init(jax.random.PRNGKey(0)), []
     for _ in range(chunks):
         ts, m = trainer.run_chunk(ts)

@@ -29,6 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _devices  # noqa: E402,F401  (--host-devices, before JAX starts)
+from _checkout import import_checkout  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -90,17 +91,8 @@ def gradient_steps_alone(trainer: Trainer, ts, update_steps: int, repeat: int) -
 def load_checkout(root: str):
     """(load_config, Trainer) of the checkout at ``root``, its own ``zmerge_jax`` modules (as
     ``step_versions.py``); the modules of an earlier call are dropped first."""
-    for m in [m for m in sys.modules if m == "zmerge_jax" or m.startswith("zmerge_jax.")]:
-        del sys.modules[m]
-    sys.path.insert(0, root)
-    try:
-        import zmerge_jax
-        from zmerge_jax.config import load_config as load
-        from zmerge_jax.training.train import Trainer as trainer_cls
-        assert Path(zmerge_jax.__file__).resolve().is_relative_to(root), f"{zmerge_jax.__file__} is not under {root}"
-    finally:
-        sys.path.remove(root)
-    return load, trainer_cls
+    config, train = import_checkout(root, "zmerge_jax.config", "zmerge_jax.training.train")
+    return config.load_config, train.Trainer
 
 
 def bench_configs(cases, warm_chunks: int, update_steps: int, repeat: int) -> list[dict]:

@@ -15,7 +15,6 @@ import argparse
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from zmerge_jax.config import Config, apply_overrides, from_dict, load_config, to_dict

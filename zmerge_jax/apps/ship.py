@@ -232,7 +232,7 @@ def format_readme(all_cards: list[dict]) -> str:
                      f"{_minutes(c['train_wall_s'])} | `{c['commit']}` | `{c['obs_layout']}` |")
     for c in all_cards:
         lines += ["", f"## `{c['name']}` ({c['method']})", "",
-                  f"- trained by: " + (f"`{c['train_command']}`" if c["train_command"] else
+                  "- trained by: " + (f"`{c['train_command']}`" if c["train_command"] else
                                        "(command not recorded; the whole configuration is its `config.yaml`)"),
                   f"- retrain: `{c['retrain_command']}`, then `{c['ship_command']}`",
                   f"- commit `{c['commit']}` ({c['commit_of']}), {c['step']} steps, {_minutes(c['train_wall_s'])} "

@@ -268,6 +268,32 @@ def test_accelerate_is_clipped_to_the_speed_limit_and_zero(zm):
     np.testing.assert_array_equal(np.asarray(new.sim.vehicles.v)[:2], [32.0, 0.0])
 
 
+def test_jerk_limit_caps_the_rise_and_eases_into_the_speed_limit(zm):
+    # agent.jerk_limit J: accelerate(a) <= min(max(a_prev, 0) + J dt, sqrt(2 J (limit - v))); braking passes.
+    # Slots: 0 from rest asks +2.6; 1 already at +1.0 asks +2.6; 2 just below the limit; 3 coming out of braking;
+    # 4 brakes hard from +2.0 (never limited).
+    j = 2.0
+    state = zm.build([20.0, 60.0, 100.0, 140.0, 180.0], [20.0, 20.0, 31.9, 20.0, 20.0], [1, 2, 1, 2, 1], [True] * 5,
+                     accel=[0.0, 1.0, 2.0, -3.0, 2.0])
+    veh = state.sim.vehicles
+    action = act({0: (ACCELERATE, 2.6), 1: (ACCELERATE, 2.6), 2: (ACCELERATE, 2.6), 3: (ACCELERATE, 2.6),
+                  4: (ACCELERATE, -4.5)})
+    kind = jnp.where(state.agents, action.kind, -1)
+    expected_a = [j * DT, 1.0 + j * DT, np.sqrt(2 * j * 0.1), j * DT, -4.5]
+    for limits, a_exp in ((zm.env.limits._replace(jerk_limit=j), expected_a), (zm.env.limits, [2.6] * 4 + [-4.5])):
+        control, _ = decode(zm.quiet, veh, kind, action, state.agents, zm.env.spec, limits)
+        v_exp = np.minimum(np.asarray(veh.v)[:5] + np.float32(a_exp) * DT, V0)
+        np.testing.assert_allclose(np.asarray(control.speed)[:5], v_exp, atol=1e-5)
+    assert zm.env.limits.jerk_limit == 0.0  # off by default
+
+
+def test_jerk_limit_is_read_from_the_config():
+    cfg = load_config(DEFAULT_CONFIG, [f"traffic.max_vehicles={N}", "agent.jerk_limit=1.5"])
+    assert MergeEnv.from_config(cfg)[0].limits.jerk_limit == 1.5
+    with pytest.raises(Exception, match="jerk_limit"):
+        load_config(DEFAULT_CONFIG, ["agent.jerk_limit=-1"])
+
+
 def test_accelerate_overrides_idm_behind_a_slow_leader(zm):
     # IDM would brake hard 10 m behind a standing car; the agent's speed is applied anyway.
     state = zm.build([100.0, 115.0], [20.0, 0.0], [1, 1], [True, False])

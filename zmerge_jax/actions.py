@@ -6,7 +6,10 @@ An action per slot is a discrete ``kind`` (``methods.LEFT`` .. ``KEEP``) with th
 
 - left/right: a lane-change request carried out after movement without safety checks (SUMO
   laneChangeMode 0); longitudinal control stays IDM with the vehicle's gap setting.
-- accelerate(a): next speed ``clip(v + a dt, 0, speed_limit)``, applied exactly (speedMode 32).
+- accelerate(a): next speed ``clip(v + a dt, 0, speed_limit)``, applied exactly (speedMode 32). With
+  ``agent.jerk_limit`` J > 0, a is first capped at ``max(a_prev, 0) + J dt`` (a_prev: the acceleration realised
+  in the step before; out of braking it may go straight to J dt) and at ``sqrt(2 J (speed_limit - v))``, from which a falls to 0 at jerk J just as the vehicle
+  reaches the speed limit; a lower a (braking) passes unchanged, so the limit never delays braking.
 - gap(g): the vehicle's IDM minimum gap s0 becomes g and stays until changed; IDM drives.
 - keep: IDM with the current gap setting, no lane change.
 
@@ -58,6 +61,7 @@ class AgentLimits(NamedTuple):
     gap_min: float
     gap_max: float
     shield: bool = False  # the safety shield (module docstring)
+    jerk_limit: float = 0.0  # m/s^3, accelerate's rising-jerk limit and eased approach to the speed limit; 0 = off
 
 
 def check_kinds(kind, agents=None, where: str = "action.kind") -> None:
@@ -198,6 +202,10 @@ def decode(params: SimParams, veh: VehicleState, kind, action: HybridAction, age
     """
     dt = params.sim.step_length
     accel = jnp.clip(action.accel, limits.accel_min, limits.accel_max)
+    if limits.jerk_limit > 0.0:  # static: the module docstring's accelerate(a)
+        j = limits.jerk_limit
+        ease = jnp.sqrt(2.0 * j * jnp.maximum(params.road.speed_limit - veh.v, 0.0))
+        accel = jnp.minimum(accel, jnp.minimum(jnp.maximum(veh.accel, 0.0) + j * dt, ease))
     gap = jnp.clip(action.gap, limits.gap_min, limits.gap_max)
     speed = jnp.clip(veh.v + accel * dt, 0.0, params.road.speed_limit)
     if limits.shield:

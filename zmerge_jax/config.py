@@ -221,6 +221,10 @@ class AgentConfig:
                                         "accel) is min(driver.accel, accel_max), not driver.accel: keep, gap and "
                                         "lane changes then stay within accelerate's range (types.av_accel; "
                                         "docs/model.md; docs/results.md, ablation)")
+    jerk_limit: float = _f(0.0, 0.0, 100.0, doc="m/s^3, 0 = off: accelerate(a) never raises a positive acceleration "
+                                                "faster than this, and eases off towards the speed limit (at most "
+                                                "sqrt(2 jerk_limit (limit - v))); braking is never limited "
+                                                "(actions.decode; docs/results.md, ablation)")
     mask_infeasible: bool = _f(False, doc="the greedy choice, the exploring choice and the Double target's argmax "
                                           "skip the lane changes the action profiler would refuse, read from the "
                                           "same observation (actions.feasible_kinds; docs/results.md, ablation)")

@@ -59,7 +59,7 @@ class MergeEnv:
         sim, params = Simulator.from_config(cfg)
         a = cfg.agent
         env = cls(sim=sim, spec=method_spec(cfg.env.method),
-                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max, a.shield),
+                  limits=AgentLimits(a.accel_min, a.accel_max, a.gap_min, a.gap_max, a.shield, a.jerk_limit),
                   episode_steps=cfg.env.episode_steps, rsu_period_steps=cfg.v2x.rsu_period_steps,
                   latency_steps=cfg.v2x.latency_steps, lossy_v2x=cfg.v2x.packet_loss > 0,
                   jerk_reward=cfg.reward.comfort_jerk > 0)

@@ -18,9 +18,11 @@ from sumo_validate.evaluate import EvalSpec, mean_and_std, run_seeds
 from sumo_validate.settings import SumoSettings
 
 # Domain randomisation of the transfer study (docs/sim2sim.md): drivers and demand +-20 % per training episode.
+# Of the lane-change parameters, those that act on this road (docs/sim2sim.md 4) and can move both ways:
+# lc_cooperative defaults to its upper bound 1 (x1.2 is refused by the config's check).
 RANDOMIZE_OVERRIDES = ("randomize.enabled=true", "randomize.driver_spread=0.2", "randomize.demand_spread=0.2",
-                       "randomize.driver_params=[accel,decel,tau,min_gap,lc_assertive,lc_cooperative_margin,"
-                       "lc_speed_gain,speed_factor]")
+                       "randomize.driver_params=[accel,decel,tau,min_gap,lc_assertive,lc_speed_gain,"
+                       "speed_factor]")
 
 
 def surrogate_overrides(cfg: Config | None) -> tuple:

@@ -35,6 +35,7 @@ def test_round_trip():
     ("traffic.ramp_flow=abc", "traffic.ramp_flow must be a number, got 'abc'"),
     ("traffic.max_vehicles=12.5", "traffic.max_vehicles must be an integer"),
     ("driver.overtake_right=3", "driver.overtake_right must be true or false"),
+    ("driver.no_pass_right=sumo", "driver.no_pass_right = 'sumo'; allowed: follow, lc2013"),
     ("traffic.flow=1", "unknown key 'traffic.flow' in 'traffic'; allowed: depart_speed, mainline_flow"),
     ("trafic.mainline_flow=1", "unknown key 'trafic' at the top level"),
     ("road.accel_lane_end=330", "zones do not fit the road: road.accel_lane_end (330.0) must be < road.length"),

@@ -163,6 +163,73 @@ def test_no_overtaking_on_the_right(small, quiet_params):
     assert float(free.vehicles.v[0]) >= 30.0          # with overtake_right it keeps its speed (or speeds up)
 
 
+@pytest.fixture(scope="module")
+def small_lc2013():
+    """(sim, params, jitted step) of ``small`` with ``driver.no_pass_right=lc2013``, no arrivals."""
+    from conftest import DEFAULT_CONFIG, SMALL_SLOTS
+
+    from zmerge_jax.config import load_config
+    from zmerge_jax.simulator import Simulator
+    cfg = load_config(DEFAULT_CONFIG, [f"traffic.max_vehicles={SMALL_SLOTS}", "traffic.penetration_rate=0.0",
+                                       "traffic.mainline_flow=0", "traffic.ramp_flow=0", "driver.no_pass_right=lc2013"])
+    sim, params = Simulator.from_config(cfg)
+    return sim, params, jax.jit(sim.step)
+
+
+def test_no_overtaking_on_the_right_lc2013_never_slows_below_the_left_leader(small_lc2013):
+    sim, params, step = small_lc2013
+    # 30 m/s on lane 1, a 20 m/s car 55 m ahead on lane 2 (it speeds up to its desired speed): following it would
+    # need more than decel, so the advice is v - decel dt (from the second step on: advice is for the next step);
+    # the vehicle stays behind it on its lane, never slower than the leader was a step before.
+    state = sim.state_from_arrays(params, [60.0, 120.0], [30.0, 20.0], [1, 2])
+    d, dt = params.driver, float(params.sim.step_length)
+    speeds, lead_speeds, gaps, lanes, impulse = [], [], [], [], []
+    for i in range(40):
+        state, _ = step(jax.random.PRNGKey(i), state, params)
+        v = state.vehicles
+        speeds.append(float(v.v[0]))
+        lead_speeds.append(float(v.v[1]))
+        gaps.append(float(v.x[1] - v.x[0]) - float(d.length))
+        lanes.append(int(v.lane[0]))
+        impulse.append(float(v.speed_gain_left[0]))
+    assert speeds[1] == pytest.approx(speeds[0] - float(d.decel) * dt, abs=1e-4)   # brakes at decel, not harder
+    assert all(a >= b - 1e-4 for a, b in zip(speeds[1:], lead_speeds[:-1]))         # never below the leader's speed
+    assert min(gaps) > 0.0 and set(lanes) == {1}                                    # never passes it on the right
+    assert max(impulse) > 0.0                                                       # the impulse to change left
+
+
+def test_no_pass_right_advice_forms(small_lc2013):
+    from zmerge_jax.dynamics import idm, strategic
+    from zmerge_jax.dynamics.lane_change import no_pass_right_advice
+    from zmerge_jax.dynamics.neighbours import Neighbour
+    sim, params, _ = small_lc2013
+    d, dt = params.driver, float(params.sim.step_length)
+    v0 = idm.desired_speed(d, params.road.speed_limit)
+
+    def advice(v_ego, v_lead, gap, speed_gain_left=0.0, p=params):
+        state = sim.state_from_arrays(p, [100.0, 100.0 + float(d.length) + gap], [v_ego, v_lead], [1, 2])
+        veh = state.vehicles.replace(speed_gain_left=state.vehicles.speed_gain_left.at[0].set(speed_gain_left))
+        n = sim.num_slots
+        lead = Neighbour(slot=jnp.where(jnp.arange(n) == 0, 1, -1), exists=jnp.arange(n) == 0)
+        out = no_pass_right_advice(p, veh, lead, jnp.arange(n) == 0, jnp.zeros((n,), bool), v0,
+                                   idm.free_term(d, veh.v, v0))
+        return [np.asarray(a)[0] for a in out]
+
+    applies, adv, impulse, dv = advice(30.0, 20.0, 20.0)            # close: stay at the leader's speed at least
+    assert applies and impulse and dv == pytest.approx(10.0) and adv == pytest.approx(30.0 - float(d.decel) * dt)
+    _, adv, _, _ = advice(20.3, 20.0, 0.5)                          # alongside: no slower than the leader
+    assert adv == pytest.approx(20.0)
+    _, adv, _, _ = advice(20.3, 20.0, 0.5, speed_gain_left=1.0)     # wants left for speed: may brake below it
+    assert adv == pytest.approx(max(20.3 - float(d.decel) * dt, 20.0 - strategic.HELP_OVERTAKE))
+    assert adv < 20.0
+    applies, adv, _, _ = advice(30.0, 20.0, 300.0)                  # far: the free following speed, no impulse
+    assert applies and adv >= 30.0 - 1e-4
+    assert not advice(20.0, 25.0, 20.0)[0]                          # slower than the leader: no advice
+    assert not advice(15.0, 10.0, 20.0)[0]                          # congested (below 60 km/h)
+    allowed = params.replace(driver=d.replace(overtake_right=jnp.float32(1.0)))
+    assert not advice(30.0, 20.0, 20.0, p=allowed)[0]
+
+
 def test_controlled_vehicles_follow_the_hook(small, quiet_params):
     sim, _, step = small
     n = sim.num_slots

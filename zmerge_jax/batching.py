@@ -43,7 +43,7 @@ def view_of(sim: Simulator, view_slots: int) -> Simulator:
     """The simulator of a compacted view of ``view_slots`` slots, with ``sim``'s key layout."""
     return Simulator(num_slots=view_slots, num_lanes=sim.num_lanes, key_slots=sim.key_slots or sim.num_slots,
                      driver_model=sim.driver_model, depart_speed=sim.depart_speed,
-                     accel_slots=sim.accel_slots, cap_av_accel=sim.cap_av_accel)
+                     accel_slots=sim.accel_slots, cap_av_accel=sim.cap_av_accel, no_pass_right=sim.no_pass_right)
 
 
 def step_sims(sim: Simulator, keys: jax.Array, states: SimState, params: SimParams,

@@ -69,6 +69,7 @@ class RoadConfig:
 
 DEPART_SPEEDS = ("max", "desired")
 DRIVER_MODELS = ("idm", "krauss")
+NO_PASS_RIGHT = ("follow", "lc2013")
 
 
 @dataclass(frozen=True)
@@ -125,12 +126,20 @@ class DriverConfig:
                                            "the acceptance time is this x (v0 / speed limit) x max(1, v) s (SUMO's 7)")
     overtake_right: bool = _f(False, doc="allow passing slower left-lane leaders on the right")
     congested_speed: float = _f(16.6667, 0.0, 100.0, doc="below this speed (60 km/h) passing on the right is allowed (SUMO), m/s")
+    no_pass_right: str = field(default="follow", metadata=dict(
+        doc="form of the no-overtaking-on-the-right rule (static): follow (brake behind a slower left-lane leader "
+            "at a safe gap, up to decel, in the speed planning) | lc2013 (SUMO's MSLCM_LC2013 form as next-step "
+            "speed advice: never below that leader's speed unless the vehicle already wants to change left for "
+            "speed, else that speed less 10 km/h where following it needs more than decel; only where faster than "
+            "it or on a faster lane; with a speed-gain impulse to change left; docs/model.md step 4)"))
     sigma: float = _f(0.5, 0.0, 1.0, doc="Krauss dawdling (SUMO sigma): each step the speed drops by up to sigma x "
                       "accel x dt at random (driver.model=krauss only; SUMO's default 0.5)")
 
     def check(self, key: str) -> None:
         if self.model not in DRIVER_MODELS:
             raise ConfigError(f"{key}.model = {self.model!r}; allowed: {', '.join(DRIVER_MODELS)}")
+        if self.no_pass_right not in NO_PASS_RIGHT:
+            raise ConfigError(f"{key}.no_pass_right = {self.no_pass_right!r}; allowed: {', '.join(NO_PASS_RIGHT)}")
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,7 @@ class Simulator:
     depart_speed: str = "max"   # traffic.depart_speed: insertion at the highest safe speed or only at the desired one
     accel_slots: int = 0    # vehicles the acceleration lane holds at most (strategic.accel_lane_capacity; 0: all slots)
     cap_av_accel: bool = False  # agent.cap_idm_accel: the AVs' own car following takes types.av_accel (plan_speeds)
+    no_pass_right: str = "follow"  # driver.no_pass_right: follow (plan_speeds) | lc2013 (lane_change.no_pass_right_advice)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:
@@ -50,7 +51,7 @@ class Simulator:
                   small_view_slots=c.small_view_slots,
                   view_min_envs=c.view_min_envs, large_share=c.view_large_share, block_envs=c.block_envs,
                   driver_model=cfg.driver.model, depart_speed=cfg.traffic.depart_speed,
-                  cap_av_accel=cfg.agent.cap_idm_accel,
+                  cap_av_accel=cfg.agent.cap_idm_accel, no_pass_right=cfg.driver.no_pass_right,
                   accel_slots=strategic.accel_lane_capacity(cfg.road.accel_lane_end - cfg.road.merge_start,
                                                             cfg.surrogate.apply(cfg.driver).length))
         if cfg.road.length + 50.0 > sim.layout.max_x:
@@ -152,13 +153,14 @@ class Simulator:
                            else idm.stop_speed(d_own, v, lane_end, v0, dt, free), jnp.inf)
         comfortable = v - d.decel * dt
 
-        # No overtaking on the right (LC2013): brake behind a slower left-lane leader unless congested.
-        v_left = jnp.maximum(follow_speed(v, gap_to(l_lead), speed_of(l_lead), True, veh.min_gap, free), comfortable)
-        no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed) & (lane >= 1)
-        follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & no_pass
-        v_advice = jnp.where(follow_left, v_left, jnp.inf)
-
-        v_safe = jnp.minimum(jnp.minimum(v_follow, v_stop), v_advice)
+        v_safe = jnp.minimum(v_follow, v_stop)
+        if self.no_pass_right == "follow":  # static; with "lc2013" the rule is speed advice (lane_change.py)
+            # No overtaking on the right: brake behind a slower left-lane leader unless congested.
+            v_left = jnp.maximum(follow_speed(v, gap_to(l_lead), speed_of(l_lead), True, veh.min_gap, free),
+                                 comfortable)
+            no_pass = (d.overtake_right < 0.5) & (v > d.congested_speed) & (lane >= 1)
+            follow_left = l_lead.exists & (gap_to(l_lead) > 0.0) & no_pass
+            v_safe = jnp.minimum(v_safe, jnp.where(follow_left, v_left, jnp.inf))
         if use_krauss:
             v_next = krauss.finalize_speed(d_own, v, v_safe, v0, dt, key)
         else:
@@ -214,7 +216,7 @@ class Simulator:
         keys = compact(moved_keys, ~take(gone, layout.slot(moved_keys)) & (layout.lane(moved_keys) < self.num_lanes))
 
         # 2. Lane changes (once, after movement).
-        lc = lane_changes(params, layout, veh, keys, control, self.driver_model, self.accel_slots)
+        lc = lane_changes(params, layout, veh, keys, control, self.driver_model, self.accel_slots, self.no_pass_right)
         new_lane = veh.lane + lc.direction
         veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
                           keep_right=lc.keep_right, merge_blocked=lc.merge_blocked,

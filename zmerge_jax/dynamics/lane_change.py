@@ -16,6 +16,16 @@
   ``route_dist`` less the braking distance at v0, and the room up to a slower right leader less the secure
   gap), at most ``acceptance``; it changes right at ``desire * lc_keep_right >= 1``. On the default 320 m road
   this almost never fires at speed, as in SUMO.
+- No overtaking on the right, ``driver.no_pass_right=lc2013`` (MSLCM_LC2013::_wantsChange, VARIANT_20
+  noOvertakeRight; with ``follow`` the rule is in ``Simulator.plan_speeds`` instead): a vehicle that is not
+  congested (``strategic.congested``), not ``overtake_right`` and not urgently leaving the acceleration lane, with
+  a left-lane leader it is faster than (``deltaV = max(vMax - the left lane's vMax, v - v_leader) > 0``), is advised
+  for the next step its safe following speed behind that leader where that needs no more than ``decel``, else
+  ``max(v - decel dt, v_leader - HELP_OVERTAKE)``, and never below ``v_leader`` unless its left speed-gain desire
+  is already at the threshold; that advice also bounds its own lane's speed in the left gain. Where following
+  the leader with ``8 deltaV`` m less gap would need a lower speed, the desire to change left gets the impulse
+  ``dt deltaV / max(vMax, 10)``, and such a vehicle may change left for speed without a positive gain (SUMO's
+  ``changeLeftToAvoidOvertakeRight``; otherwise a speed-gain change needs a positive gain in this mode, as in SUMO).
 - Safety (LC2013): blocked if the target-lane leader gap (minus own minGap) is below
   ``secure_gap(ego, leader) / lc_assertive`` or the follower gap (minus its minGap) is below
   ``secure_gap(follower, ego) / lc_assertive``. HVs never change onto lane 0.
@@ -96,14 +106,51 @@ def gap_tests(params: SimParams, veh: VehicleState, leader: Neighbour, follower:
     return lead_ok, foll_ok
 
 
+def no_pass_right_advice(params: SimParams, veh: VehicleState, l_lead: Neighbour, left_adj, exempt, v0, free,
+                         model: str = "idm"):
+    """SUMO's no-overtaking-on-the-right rule (MSLCM_LC2013::_wantsChange, VARIANT_20; module docstring), per
+    slot: ``(applies, advice, impulse, delta_v)``, the advice a next-step speed (inf where it does not apply).
+
+    ``l_lead``: the left-lane leader (restricted to adjacent lanes); ``left_adj``: a left lane exists beside;
+    ``exempt``: vehicles that urgently leave the acceleration lane (SUMO's urgent strategic branch skips the
+    rule); ``model`` (static): the car-following model whose follow speed is compared."""
+    d, road = params.driver, params.road
+    dt = params.sim.step_length
+    v = veh.v
+    v_l = _take(veh.v, l_lead, 0.0)
+    gap = _take(veh.x, l_lead, 0.0) - d.length - veh.x   # bumper gap; negative where the leader is alongside
+    # every lane has the road's one speed limit, so the lanes' vMax differ by 0 here
+    v_max_own = v_max_left = v0
+    delta_v = jnp.maximum(v_max_own - v_max_left, v - v_l)
+    avoid = (d.overtake_right < 0.5) & ~strategic.congested(d, road.speed_limit, v)
+    applies = avoid & veh.active & left_adj & l_lead.exists & ~exempt & (delta_v > 0)
+
+    def follow(g):
+        if model == "krauss":  # static
+            return krauss.follow_speed(d, v, g, v_l, True, veh.min_gap, dt)
+        return idm.follow_speed(d, v, g, v_l, True, v0, veh.min_gap, dt, free)
+
+    v_follow = follow(gap)
+    v_max_decel = strategic.min_next_speed(d, v, dt)
+    v_safe = jnp.where(v_follow >= v_max_decel, v_follow,
+                       jnp.maximum(v_max_decel, v_l - strategic.HELP_OVERTAKE))
+    threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
+    wants_left = (veh.speed_gain_left >= threshold) & (d.lc_speed_gain > 0)
+    v_safe = jnp.where(wants_left, v_safe, jnp.maximum(v_safe, v_l))
+    impulse = applies & (follow(gap - 8.0 * delta_v) < v_safe)
+    return applies, jnp.where(applies, v_safe, jnp.inf), impulse, delta_v
+
+
 def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys,
-                 control: VehicleControl, model: str = "idm", accel_slots: int = 0) -> LaneChangeResult:
+                 control: VehicleControl, model: str = "idm", accel_slots: int = 0,
+                 no_pass_right: str = "follow") -> LaneChangeResult:
     """Decide this step's lane changes on the post-movement state (``sorted_keys`` matches ``veh``).
 
     ``accel_slots`` (static): at least the number of vehicles the acceleration lane holds at once
     (``strategic.accel_lane_capacity``); the strategic advice is computed for that many of lane 0's most
     downstream vehicles and one more of lane 1's from the merging point on, where that is at most
-    ``strategic.CANDIDATE_SHARE`` of the slots (else, and with 0, for every slot)."""
+    ``strategic.CANDIDATE_SHARE`` of the slots (else, and with 0, for every slot). ``no_pass_right`` (static,
+    ``driver.no_pass_right``): with ``lc2013`` the no-overtaking-on-the-right advice is given here."""
     d, road = params.driver, params.road
     dt = params.sim.step_length
     num_lanes = layout.num_lanes
@@ -132,8 +179,9 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
         q1, q1_valid = strategic.lane_from(layout, sorted_keys, 1, road.merge_start, min(accel_slots + 1, n))
     else:
         q, q_valid = q1, q1_valid = slots, jnp.ones((n,), bool)
+    lc2013 = no_pass_right == "lc2013"  # static
     advice = strategic.merge_advice(params, veh, q, q_valid, urgent, remaining, left_space, l_lead, l_foll, lead_ok_l,
-                                    foll_ok_l, v0, idm.free_term(d, veh.v, v0))
+                                    foll_ok_l, v0, idm.free_term(d, veh.v, v0), congested_limit=lc2013)
     mainline = veh.active & (lane >= 1)
     hv_right_ok = right_adj & (right_lane >= 1)  # HVs never move onto the acceleration lane
 
@@ -141,13 +189,21 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     v_own = anticipated_speed(params, veh, v0, own_lead, free)
     v_left = anticipated_speed(params, veh, v0, l_lead, free)
     v_right = anticipated_speed(params, veh, v0, r_lead, free)
+    prev_left = veh.speed_gain_left
+    if lc2013:
+        np_applies, np_advice, np_impulse, np_delta_v = no_pass_right_advice(
+            params, veh, l_lead, left_adj, urgent & strategic_left & hv, v0, free, model)
+        v_own_left = jnp.where(np_applies, jnp.minimum(v_own, np_advice), v_own)  # LC2013's thisLaneVSafe
+        prev_left = prev_left + jnp.where(np_impulse, dt * np_delta_v / jnp.maximum(
+            v0, strategic.RELGAIN_NORMALIZATION_MIN_SPEED), 0.0)
+    else:
+        v_own_left = v_own
     gain_left = jnp.where(mainline & left_adj,
-                          (v_left - v_own) / jnp.maximum(jnp.maximum(v_left, v_own), idm.NUMERICAL_EPS), 0.0)
+                          (v_left - v_own_left) / jnp.maximum(jnp.maximum(v_left, v_own_left), idm.NUMERICAL_EPS), 0.0)
     gain_right = jnp.where(mainline & hv_right_ok,
                            (v_right - v_own) / jnp.maximum(jnp.maximum(v_right, v_own), idm.NUMERICAL_EPS), 0.0)
     decay = 0.5 ** dt
-    sg_left = jnp.where(gain_left > idm.NUMERICAL_EPS, veh.speed_gain_left + dt * gain_left,
-                        veh.speed_gain_left * decay)
+    sg_left = jnp.where(gain_left > idm.NUMERICAL_EPS, prev_left + dt * gain_left, prev_left * decay)
     sg_right = jnp.where(gain_right > idm.NUMERICAL_EPS, veh.speed_gain_right + dt * gain_right,
                          veh.speed_gain_right * decay)
     threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
@@ -155,6 +211,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     route = route_dist(road, x)
     lasts = route / jnp.maximum(SPEED_GAIN_MIN_SPEED, veh.v) > SPEED_GAIN_MIN_SECONDS
     speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts
+    if lc2013:  # LC2013: a speed-gain change left needs a positive gain or the impulse of the rule above
+        speed_left = speed_left & ((gain_left > idm.NUMERICAL_EPS) | np_impulse)
     speed_right = (sg_right > threshold) & (d.lc_speed_gain > 0) & lasts
 
     # keep right, LC2013's legacy acceptance time (lcKeepRightAcceptanceTime -1): the seconds the right lane can be
@@ -184,8 +242,11 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     safe_left = lead_ok_l & foll_ok_l
     safe_right = is_safe(params, veh, r_lead, r_foll, model)
     blocked_now = hv & strategic_go & ~safe_left
-    lc_advice = strategic.collect(n, (advice.dest, advice.value),
-                                  strategic.slow_down_for_blocked(params, veh, q1, q1_valid, blocked_now, r_lead, v0, free))
+    pieces = [(advice.dest, advice.value),
+              strategic.slow_down_for_blocked(params, veh, q1, q1_valid, blocked_now, r_lead, v0, free)]
+    if lc2013:
+        pieces.append((slots, np_advice))
+    lc_advice = strategic.collect(n, *pieces)
     go_left = hv & want_left & safe_left
     go_right = hv & want_right & safe_right
     direction = jnp.where(go_left, 1, jnp.where(go_right, -1, 0)).astype(jnp.int32)

@@ -58,6 +58,8 @@ HELP_DECEL_FACTOR = 1.0             # a helping follower assumes this x its dece
 CUT_IN_LEFT_SPEED_THRESHOLD = 27.0  # m/s
 MAX_ONRAMP_LENGTH = 200.0           # m, a longer acceleration lane is not treated as an on-ramp
 POSITION_EPS = 0.1                  # m, SUMO's POSITION_EPS
+RELGAIN_NORMALIZATION_MIN_SPEED = 10.0  # m/s, floor of the speed that normalises a relative speed gain
+CONGESTED_SPEED_LIMIT = 60.1 / 3.6  # m/s, MSVehicle::congested: on a lane limited below this a vehicle is congested
 # The advice is computed on the acceleration lane's candidates only where they are at most this share of the
 # slots: on a 32-slot view the gathers cost more than they save (one run, BENCHMARKS.md 2026-12-16)
 CANDIDATE_SHARE = 0.25
@@ -82,6 +84,13 @@ def brake_gap(d: DriverParams, v, dt):
     reduction = d.decel * dt
     n = jnp.floor(v / reduction)
     return dt * (n * v - reduction * n * (n + 1.0) / 2.0) + v * d.tau
+
+
+def congested(d: DriverParams, speed_limit, v, with_limit: bool = True):
+    """MSVehicle::congested: below ``congested_speed`` (60 km/h), or (``with_limit``, static) on a lane whose
+    speed limit is below 60.1 km/h; passing on the right is allowed then."""
+    slow = v < d.congested_speed
+    return (slow | (speed_limit < CONGESTED_SPEED_LIMIT)) if with_limit else slow
 
 
 def min_next_speed(d: DriverParams, v, dt):
@@ -137,13 +146,14 @@ def lane_from(layout: KeyLayout, sorted_keys, lane: int, x, k: int):
 
 
 def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remaining, left_space, lead: Neighbour,
-                 foll: Neighbour, lead_ok, foll_ok, v0, free) -> MergeAdvice:
+                 foll: Neighbour, lead_ok, foll_ok, v0, free, congested_limit: bool = False) -> MergeAdvice:
     """informLeader / informFollower of every ``urgent`` merger (module docstring), as next-step advice.
 
     ``q`` (K,): the slots that may be urgent (every urgent slot must be among them where ``q_valid``; e.g. the
     acceleration lane's, ``downstream_of_lane``): the advice is computed on these K, for ``collect`` to
     scatter to the N slots. The other arguments are per slot (N,): ``lead``/``foll`` the lane-1 leader and follower of
-    each slot, ``lead_ok``/``foll_ok`` the gap tests, ``free`` the IDM free term.
+    each slot, ``lead_ok``/``foll_ok`` the gap tests, ``free`` the IDM free term. ``congested_limit`` (static,
+    ``driver.no_pass_right=lc2013``): the congested test also takes the lane's speed limit (``congested``).
     """
     d = params.driver
     dt = params.sim.step_length
@@ -171,8 +181,8 @@ def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remai
     overtake_dist = jnp.maximum(0.0, gap_l + (L + take(veh.min_gap, li)) + L + idm.secure_gap(d, v_l, v))
     dv = planned - v_l
     overtake_time = jnp.where(dv > 0, overtake_dist / jnp.maximum(dv, idm.NUMERICAL_EPS), remaining + 1.0)
-    congested = v < d.congested_speed
-    cannot_overtake = ((dv < 0) | (~congested & (d.overtake_right < 0.5))
+    is_congested = congested(d, params.road.speed_limit, v, congested_limit)
+    cannot_overtake = ((dv < 0) | (~is_congested & (d.overtake_right < 0.5))
                        | (left_space - brake_gap(d, v, dt) < overtake_dist) | (remaining < overtake_time))
     fall_decel = jnp.minimum(d.decel, jnp.maximum(MIN_FALLBEHIND, (v - target) / remaining))
     fall_speed = jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))

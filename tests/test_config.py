@@ -23,6 +23,17 @@ def test_override_from_command_line_syntax():
         cfg.traffic.penetration_rate = 0.1  # frozen
 
 
+@pytest.mark.parametrize("path", sorted(DEFAULT_CONFIG.parent.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads_and_validates(path):
+    assert isinstance(load_config(path), Config)
+
+
+def test_long_yaml_is_fast_yaml_with_a_longer_budget():
+    fast, long = (load_config(DEFAULT_CONFIG.parent / n) for n in ("fast.yaml", "long.yaml"))
+    assert long.train.total_steps > fast.train.total_steps
+    assert replace(long, train=dict(total_steps=fast.train.total_steps, epsilon_decay=fast.train.epsilon_decay)) == fast
+
+
 def test_round_trip():
     cfg = replace(Config(), traffic=dict(mainline_flow=1200))
     assert from_dict(Config, to_dict(cfg)) == cfg

@@ -33,21 +33,25 @@ from zmerge_jax.types import SimParams
 SPREAD_FLOOR = 0.05      # smallest std of a log-scale in the search (keeps a round from collapsing)
 
 
-@partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps", "per_road"))
+@partial(jax.jit, static_argnames=("sim", "num_envs", "num_steps", "per_road", "record"))
 def simulate(sim: Simulator, params: SimParams, key: jax.Array, num_envs: int, num_steps: int,
-             per_road: bool = False) -> dict:
+             per_road: bool = False, record: bool = False):
     """``G`` parameter groups (leaves with a leading G axis) x ``num_envs`` roads from an empty road.
 
     Every group runs the same ``num_envs`` road keys. Returns the per-step metrics and merge stats of each
     group summed over its roads: dict of (G, T) (``merge_bins``: (G, T, B)); with ``per_road`` (static), each
-    road's own: (G, E, T) (``merge_bins``: (G, E, T, B)).
+    road's own: (G, E, T) (``merge_bins``: (G, E, T, B)). With ``record`` (static, implies ``per_road``):
+    ``(metrics, Trajectory)``, the trajectory's leaves (G, E, T, N), every road's vehicles after each step.
     """
     k_reset, k_run = jax.random.split(key)
     reset_keys, run_keys = jax.random.split(k_reset, num_envs), jax.random.split(k_run, num_envs)
 
     def group(p):
         states = jax.vmap(sim.reset, in_axes=(0, None))(reset_keys, p)
-        per_env = jax.vmap(lambda s, k: scan_steps(sim, p, s, k, num_steps, extra=merge_stats)[1][0])(states, run_keys)
+        per_env, traj = jax.vmap(lambda s, k: scan_steps(sim, p, s, k, num_steps, record=record,
+                                                         extra=merge_stats)[1])(states, run_keys)
+        if record:
+            return per_env, traj
         return per_env if per_road else {k: jnp.sum(v, axis=0) for k, v in per_env.items()}
 
     return jax.vmap(group)(params)

@@ -1,0 +1,270 @@
+"""Merger by merger, from trajectories: what each ramp vehicle met at the merging point and what it did.
+
+    python -m sumo_validate.merge_events --out R --seeds 1001-1010 --envs 32 --mainline 0.5 --ramp 0.5 1 \\
+        [--config C] [--fast-seed 7] [--markdown F]
+
+Where ``merge_grid`` compares a cell's totals, this compares the single merges that make them, in both
+simulators from the same kind of record (``zmerge_jax.rollout.Trajectory``: every slot's x, v, lane and
+``active`` after each step; SUMO's from the twin's trace, kept by ``merge_grid`` in ``<out>/sumo/<cell>/``
+and run here if missing, the fast model's from ``calibration.simulate(..., record=True)`` on the roads of
+``merge_grid.fast_grid``). A vehicle is a slot's stretch of active steps (both simulators keep a vehicle in
+its slot while it is on the road and leave a freed slot empty for a step); a ramp vehicle is one whose first
+step is on lane 0. Per ramp vehicle (``merger_records``), at the first step it is at or past the merging
+point (``road.merge_start``):
+
+- the lane-1 gap around it: from the nearest lane-1 follower's front bumper to the nearest lane-1 leader's
+  rear (``driver.length``), in m (inf where either is missing), and the follower's speed;
+- whether it stops on the acceleration lane (below ``metrics.stop_speed``, the ramp-success definition of
+  docs/metrics.md) before it merges, and when; whether it merges, when and at what x.
+
+Per run (``run_record``): the mean speed over the trajectory's vehicle-steps (a run at or above
+``merge_grid.FLOWING_SPEED`` kept flowing) and the time of the first stop (nan: none). What decides a run's
+regime is its first stop (docs/sim2sim.md 6.4): after it lane 1 breaks down in both simulators. The tables
+(``markdown``): per cell, the first stops and the regimes; then the mergers of the *flow phase* (those that
+reach the merging point before the run's first stop, the first stopper included) by lane-1 gap: how many
+meet each gap, and the share of those that stop, so that the two simulators' chance of a first stop can be
+read as (how often a merger meets each gap) x (how often it stops there).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from zmerge_jax.config import Config, load_config, replace
+
+from sumo_validate import merge_grid as mg
+
+GAP_EDGES = (0.0, 20.0, 40.0, 55.0, 70.0, math.inf)   # m, lane-1 bumper gap bins at the merging point
+QUANTILES = (10, 50, 90)
+REUSE_DROP = 1.0                                     # m
+
+
+@dataclass(frozen=True)
+class Geometry:
+    merge_start: float   # m, the merging point
+    length: float        # m, vehicle length (every type's)
+    stop_speed: float    # m/s
+    step_length: float   # s
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "Geometry":
+        return cls(cfg.road.merge_start, cfg.driver.length, cfg.metrics.stop_speed, cfg.sim.step_length)
+
+
+def vehicle_spans(active: np.ndarray, x: np.ndarray) -> list:
+    """``[(slot, first step, last step + 1), ...]``: every vehicle's stretch of steps in its slot: consecutive
+    active steps, split where x falls by more than ``REUSE_DROP`` (a slot freed and refilled between two
+    records, should a simulator do that: vehicles only move forwards)."""
+    a = np.asarray(active, bool)
+    x = np.asarray(x, np.float64)
+    reused = np.zeros_like(a)
+    reused[1:] = a[1:] & a[:-1] & (x[1:] < x[:-1] - REUSE_DROP)
+    starts_at = a & ~np.concatenate([np.zeros((1, a.shape[1]), bool), a[:-1]]) | reused
+    ends_at = a & ~np.concatenate([a[1:], np.zeros((1, a.shape[1]), bool)]) | np.concatenate(
+        [reused[1:], np.zeros((1, a.shape[1]), bool)])
+    spans = []
+    for slot in range(a.shape[1]):
+        starts, ends = np.flatnonzero(starts_at[:, slot]), np.flatnonzero(ends_at[:, slot]) + 1
+        spans.extend((slot, int(s), int(e)) for s, e in zip(starts, ends))
+    return spans
+
+
+def lane1_gap(x: np.ndarray, v: np.ndarray, lane: np.ndarray, active: np.ndarray, slot: int, length: float):
+    """``(gap, follower speed)`` on lane 1 around vehicle ``slot`` at one step (slot arrays (N,)), the vehicle
+    itself left out: from the nearest follower's front bumper to the nearest leader's rear, m (inf where
+    either is missing; the speed nan where there is no follower)."""
+    x_m = float(x[slot])
+    on1 = active & (lane == 1)
+    on1[slot] = False
+    ahead, behind = on1 & (x >= x_m), on1 & (x < x_m)
+    fv = float(v[behind][np.argmax(x[behind])]) if behind.any() else math.nan
+    if not ahead.any() or not behind.any():
+        return math.inf, fv
+    return float(x[ahead].min()) - length - float(x[behind].max()), fv
+
+
+def merger_records(traj, geo: Geometry) -> dict:
+    """Per ramp vehicle that reached the merging point: arrays ``t_mp`` (s), ``gap`` (m), ``follower_v``
+    (m/s), ``stopped`` (bool), ``t_stop`` (s, nan), ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m,
+    nan). ``traj``: one run's (T, N) arrays. The merging point is the first record at x >= merge_start (on
+    lane 1 already where the vehicle crossed it and merged in one step)."""
+    x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
+    active = active.astype(bool)
+    dt = geo.step_length
+    rows = []
+    for slot, t0, t1 in vehicle_spans(active, x):
+        if lane[t0, slot] != 0:
+            continue
+        ln, xs, vs = lane[t0:t1, slot], x[t0:t1, slot], v[t0:t1, slot]
+        at_mp = np.flatnonzero(xs >= geo.merge_start)
+        if at_mp.size == 0:
+            continue
+        k = t0 + int(at_mp[0])
+        gap, fv = lane1_gap(x[k], v[k], lane[k], active[k], slot, geo.length)
+        on1 = np.flatnonzero(ln == 1)
+        m = int(on1[0]) if on1.size else None
+        before = slice(0, m) if m is not None else slice(None)
+        stop = np.flatnonzero((ln[before] == 0) & (xs[before] >= geo.merge_start) & (vs[before] < geo.stop_speed))
+        rows.append((
+            (k + 1) * dt, gap, fv, stop.size > 0, (t0 + int(stop[0]) + 1) * dt if stop.size else math.nan,
+            m is not None, (t0 + m + 1) * dt if m is not None else math.nan,
+            float(xs[m]) if m is not None else math.nan))
+    names = ("t_mp", "gap", "follower_v", "stopped", "t_stop", "merged", "t_merge", "x_merge")
+    cols = list(zip(*rows)) if rows else [()] * len(names)
+    out = {n: np.asarray(c, np.float64) for n, c in zip(names, cols)}
+    out["stopped"], out["merged"] = out["stopped"].astype(bool), out["merged"].astype(bool)
+    return out
+
+
+def run_record(traj, geo: Geometry) -> dict:
+    """One run: its mergers (``merger_records``), its mean speed over the vehicle-steps and its first stop."""
+    rec = merger_records(traj, geo)
+    active = np.asarray(traj.active, bool)
+    speed = float(np.asarray(traj.v)[active].mean()) if active.any() else math.nan
+    stops = rec["t_stop"][rec["stopped"]]
+    return dict(mergers=rec, mean_speed=speed, first_stop=float(stops.min()) if stops.size else math.nan)
+
+
+def flow_phase(run: dict) -> dict:
+    """The mergers of ``run`` that reached the merging point no later than its first stop."""
+    rec, first = run["mergers"], run["first_stop"]
+    keep = rec["t_mp"] <= first if math.isfinite(first) else np.ones(rec["t_mp"].shape, bool)
+    return {k: v[keep] for k, v in rec.items()}
+
+
+def cell_stats(runs: list) -> dict:
+    """A cell's runs summarised: regimes, first stops, and the flow phase's mergers by lane-1 gap."""
+    first = np.array([r["first_stop"] for r in runs])
+    speed = np.array([r["mean_speed"] for r in runs])
+    flow = [flow_phase(r) for r in runs]
+    gap = np.concatenate([f["gap"] for f in flow]) if flow else np.zeros(0)
+    stopped = np.concatenate([f["stopped"] for f in flow]) if flow else np.zeros(0, bool)
+    fv = np.concatenate([f["follower_v"] for f in flow]) if flow else np.zeros(0)
+    bins = np.digitize(gap, GAP_EDGES[1:-1])
+    finite = gap[np.isfinite(gap)]
+    with_stop = first[np.isfinite(first)]
+    return dict(
+        runs=len(runs), flowing=int((speed >= mg.FLOWING_SPEED).sum()), no_stop=int(np.isnan(first).sum()),
+        first_stop_q={q: float(np.percentile(with_stop, q)) if with_stop.size else math.nan for q in QUANTILES},
+        flow_mergers=int(gap.size), flow_minutes=float(sum(
+            (r["first_stop"] if math.isfinite(r["first_stop"]) else mg.DURATION) for r in runs) / 60.0),
+        gap_q={q: float(np.percentile(finite, q)) if finite.size else math.nan for q in QUANTILES},
+        follower_v_median=float(np.nanmedian(fv)) if np.isfinite(fv).any() else math.nan,
+        per_bin=[dict(mergers=int((bins == b).sum()), stopped=int(stopped[bins == b].sum()))
+                 for b in range(len(GAP_EDGES) - 1)])
+
+
+def bin_label(b: int) -> str:
+    lo, hi = GAP_EDGES[b], GAP_EDGES[b + 1]
+    return f">= {lo:g} m" if math.isinf(hi) else f"{lo:g}-{hi:g} m"
+
+
+def markdown(stats: dict) -> str:
+    """``stats``: {cell: {"sumo": cell_stats, "fast": cell_stats}} -> two markdown tables."""
+    def q(d, fmt="{:.0f}"):
+        return " / ".join("nan" if math.isnan(d[k]) else fmt.format(d[k]) for k in QUANTILES)
+
+    lines = ["| cell | side | runs | flowing | no stop in 300 s | first stop p10 / p50 / p90, s | flow-phase mergers "
+             "(per min) | lane-1 gap at MP p10 / p50 / p90, m | follower speed p50, m/s |",
+             "|---|---|---:|---:|---:|---|---:|---|---:|"]
+    for cell, sides in stats.items():
+        for side in ("sumo", "fast"):
+            s = sides[side]
+            rate = s["flow_mergers"] / s["flow_minutes"] if s["flow_minutes"] > 0 else math.nan
+            lines.append(f"| {cell} | {side} | {s['runs']} | {s['flowing']} | {s['no_stop']} | {q(s['first_stop_q'])} | "
+                         f"{s['flow_mergers']} ({rate:.1f}) | {q(s['gap_q'], '{:.1f}')} | {s['follower_v_median']:.1f} |")
+    lines += ["", "Flow-phase mergers by the lane-1 gap they meet at the merging point: share of them, % / of those "
+              "that stop, % (count), SUMO | fast:", "",
+              "| cell | " + " | ".join(bin_label(b) for b in range(len(GAP_EDGES) - 1)) + " |",
+              "|---|" + "---|" * (len(GAP_EDGES) - 1)]
+    for cell, sides in stats.items():
+        cols = []
+        for b in range(len(GAP_EDGES) - 1):
+            parts = []
+            for side in ("sumo", "fast"):
+                s, pb = sides[side], sides[side]["per_bin"][b]
+                share = 100.0 * pb["mergers"] / s["flow_mergers"] if s["flow_mergers"] else math.nan
+                stop = 100.0 * pb["stopped"] / pb["mergers"] if pb["mergers"] else math.nan
+                parts.append(f"{share:.0f} / {stop:.0f} ({pb['stopped']}/{pb['mergers']})")
+            cols.append(" \\| ".join(parts))
+        lines.append(f"| {cell} | " + " | ".join(cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------------
+def sumo_runs(out: Path, cell, seeds) -> list:
+    from zmerge_jax.rollout import Trajectory
+
+    where = Path(out) / "sumo" / mg.cell_name(cell)
+    runs = []
+    for n in seeds:
+        with np.load(where / f"seed_{n}_trajectory.npz") as z:
+            runs.append(Trajectory(**{k: z[k] for k in z.files}))
+    return runs
+
+
+def fast_runs(cfg: Config, envs: int, seed: int, grid) -> dict:
+    """{cell name: [Trajectory per road]}: the roads of ``merge_grid.fast_grid`` (same keys), recorded."""
+    import jax
+
+    from zmerge_jax.calibration import simulate, stack
+    from zmerge_jax.rollout import Trajectory
+    from zmerge_jax.simulator import Simulator
+
+    base = replace(cfg, traffic=dict(penetration_rate=0.0))
+    sim, params = Simulator.from_config(base)
+    t = params.traffic
+    groups = [params.replace(traffic=t.replace(mainline_flow=t.mainline_flow * m, ramp_flow=t.ramp_flow * r))
+              for m, r in grid]
+    steps = int(round(mg.DURATION / base.sim.step_length))
+    _, traj = jax.device_get(simulate(sim, stack(groups), jax.random.PRNGKey(seed), envs, steps, record=True))
+    return {mg.cell_name(c): [Trajectory(*(np.asarray(getattr(traj, f))[g, e] for f in ("x", "v", "lane", "active")))
+                              for e in range(envs)] for g, c in enumerate(grid)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sumo_validate.merge_events", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default=str(mg.DEFAULT_CONFIG))
+    ap.add_argument("--out", required=True, help="results folder (SUMO traces in <out>/sumo/<cell>/, as merge_grid)")
+    ap.add_argument("--seeds", default="1001-1010", help="SUMO seeds, 'A-B' or 'a,b,c' (default %(default)s)")
+    ap.add_argument("--envs", type=int, default=32, help="fast roads per cell (default %(default)s)")
+    ap.add_argument("--fast-seed", type=int, default=7)
+    ap.add_argument("--mainline", type=float, nargs="+", default=list(mg.MAINLINE_FACTORS))
+    ap.add_argument("--ramp", type=float, nargs="+", default=list(mg.RAMP_FACTORS))
+    ap.add_argument("--workers", type=int, default=1, help="SUMO processes for missing seeds")
+    ap.add_argument("--markdown", help="also write the tables here")
+    ap.add_argument("--json", help="also write the per-cell statistics here")
+    args = ap.parse_args(argv)
+    try:
+        seeds = mg.parse_seeds(args.seeds)
+    except ValueError as e:
+        ap.error(str(e))
+    if args.envs < 1:
+        ap.error(f"--envs {args.envs}: give at least 1 road per cell")
+    cfg = load_config(args.config)
+    grid = mg.cells(args.mainline, args.ramp)
+    mg.sumo_grid(args.config, seeds, Path(args.out), grid=grid, workers=args.workers)
+    geo = Geometry.from_config(cfg)
+    fast = fast_runs(cfg, args.envs, args.fast_seed, grid)
+    stats = {}
+    for cell in grid:
+        name = mg.cell_name(cell)
+        stats[name] = dict(sumo=cell_stats([run_record(t, geo) for t in sumo_runs(Path(args.out), cell, seeds)]),
+                           fast=cell_stats([run_record(t, geo) for t in fast[name]]))
+    text = markdown(stats)
+    print(text)
+    if args.markdown:
+        Path(args.markdown).write_text(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(stats, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""Merger-by-merger records from trajectories (sumo_validate.merge_events), on hand-made and simulated runs."""
+import math
+
+import jax
+import numpy as np
+
+from sumo_validate.merge_events import Geometry, cell_stats, flow_phase, merger_records, run_record, vehicle_spans
+from zmerge_jax.calibration import simulate, stack
+from zmerge_jax.rollout import Trajectory
+
+GEO = Geometry(merge_start=200.0, length=5.0, stop_speed=0.1, step_length=0.1)
+
+
+def test_a_refilled_slot_starts_a_new_vehicle():
+    active = np.array([[1, 0], [1, 1], [0, 1], [1, 1]], bool)
+    x = np.array([[310.0, 0.0], [319.0, 5.0], [0.0, 6.0], [2.0, 1.0]])  # slot 1 refilled in place at step 3
+    assert vehicle_spans(active, x) == [(0, 0, 2), (0, 3, 4), (1, 1, 3), (1, 3, 4)]
+
+
+def test_a_merger_that_stops_then_merges_into_the_lane1_gap_it_met():
+    # slot 0: ramp vehicle reaching the MP at step 1, stopping at step 3, merging at step 5;
+    # slots 1 and 2: its lane-1 follower and leader; slot 3: a vehicle on lane 2 (not counted)
+    T = 6
+    x = np.zeros((T, 4))
+    x[:, 0] = [195.0, 200.5, 201.0, 201.0, 201.0, 203.0]
+    x[:, 1] = np.linspace(180.0, 190.0, T)
+    x[:, 2] = np.linspace(230.0, 240.0, T)
+    x[:, 3] = np.linspace(199.0, 209.0, T)
+    v = np.full((T, 4), 20.0)
+    v[:, 0] = [10.0, 5.0, 1.0, 0.05, 0.0, 2.0]
+    lane = np.tile([0, 1, 1, 2], (T, 1))
+    lane[5, 0] = 1
+    rec = merger_records(Trajectory(x, v, lane, np.ones((T, 4), bool)), GEO)
+    assert rec["t_mp"].tolist() == [0.2]
+    assert rec["gap"][0] == 232.0 - 5.0 - 182.0 and rec["follower_v"][0] == 20.0
+    assert rec["stopped"].tolist() == [True] and math.isclose(rec["t_stop"][0], 0.4)
+    assert rec["merged"].tolist() == [True] and math.isclose(rec["t_merge"][0], 0.6) and rec["x_merge"][0] == 203.0
+    run = run_record(Trajectory(x, v, lane, np.ones((T, 4), bool)), GEO)
+    assert math.isclose(run["first_stop"], 0.4)
+    assert flow_phase(run)["t_mp"].size == 1  # it reached the MP before its own stop
+
+
+def test_merges_counted_from_the_fast_trajectory_equal_the_simulators_merge_events(small, default_cfg):
+    sim, params, _ = small
+    geo = Geometry.from_config(default_cfg)
+    params = params.replace(traffic=params.traffic.replace(ramp_flow=params.traffic.ramp_flow * 2))
+    metrics, traj = jax.device_get(simulate(sim, stack([params]), jax.random.PRNGKey(3), 2, 500, record=True))
+    assert np.asarray(traj.x).shape == (1, 2, 500, sim.num_slots)
+    runs = [run_record(Trajectory(*(np.asarray(getattr(traj, f))[0, e] for f in ("x", "v", "lane", "active"))),
+                       geo) for e in range(2)]
+    merged = sum(int(r["mergers"]["merged"].sum()) for r in runs)
+    assert merged > 0
+    assert merged == int(np.asarray(metrics["merges"]).sum())
+    stats = cell_stats(runs)
+    assert stats["runs"] == 2 and sum(b["mergers"] for b in stats["per_bin"]) == stats["flow_mergers"]

@@ -1,5 +1,6 @@
 """Multi-agent Double P-DQN: losses against NumPy, the buffer, tracing, resume, sharding and a smoke run that learns."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -308,6 +309,40 @@ def test_resume_gives_the_parameters_of_the_uninterrupted_run(smoke_run, tmp_pat
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     rows = (out / "train.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4  # header + one row per chunk, none repeated by the resume
+
+
+@SMOKE_GROUP
+def test_best_policy_holds_the_networks_of_the_best_evaluation(smoke_run, tmp_path):
+    """``best_policy.msgpack`` is the learner at the evaluation with the highest reward per agent-step, loads as a
+    policy, and a resume from before its step drops it (its evaluation row is gone with it)."""
+    import shutil
+    from flax import serialization
+    from zmerge_jax.policy import BEST_POLICY_FILE, load_policy, read_file
+    from zmerge_jax.training.loop import BEST_METRIC, best_so_far, read_csv
+
+    cfg, out, summary = smoke_run
+    rows = read_csv(out / "eval.csv")
+    assert len(rows) == cfg.train.total_steps // cfg.train.eval_every
+    best = max(rows, key=lambda r: r[BEST_METRIC])
+    meta, state = read_file(out / BEST_POLICY_FILE)
+    assert meta["step"] == int(best["step"]) == summary["best_eval"]["step"]
+    assert summary["best_eval"]["score"] == best[BEST_METRIC]
+    learner = _learners_by_step(cfg, meta["step"])[meta["step"]]
+    for name in ("actor", "q"):
+        want = jax.tree.leaves(serialization.to_state_dict(getattr(learner, name)))
+        got = jax.tree.leaves(state[name])
+        assert len(want) == len(got) > 0
+        for a, b in zip(want, got):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    load_policy(out / BEST_POLICY_FILE, method=cfg.env.method)
+
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    assert best_so_far(copy) == dict(step=meta["step"], score=best[BEST_METRIC])
+    earlier = [r for r in (copy / "eval.csv").read_text().splitlines()[1:] if int(float(r.split(",")[0])) < meta["step"]]
+    (copy / "eval.csv").write_text("\n".join([(out / "eval.csv").read_text().splitlines()[0], *earlier]) + "\n")
+    assert best_so_far(copy) == dict(step=None, score=-math.inf)
+    assert not (copy / BEST_POLICY_FILE).exists()
 
 
 def _learners_by_step(cfg, last_step):

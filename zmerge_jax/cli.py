@@ -113,6 +113,9 @@ def cmd_train(args) -> int:
                                 f"stopped by {summary['stopped_by']}); beats rule: {summary['beats_rule']}",
                                 (cfg.metrics.comfort_accel, cfg.metrics.acceptable_accel)))
         print(f"run folder: {summary['run']} (learning_curve.png, train.csv, eval.csv, tb/)")
+        b = summary["best_eval"]
+        if b["step"] is not None:
+            print(f"best evaluation: step {b['step']} ({b['metric']} {b['score']:.4f}): {b['file']}")
     _warn_slot_starved(summary["slot_starved"], cfg.traffic.max_vehicles, "in training and its evaluations")
     return 0
 

@@ -42,6 +42,7 @@ VERSION = 1
 OBS_LAYOUT = f"v2x-rsu8-ego4-nbr6x5-{OBS_DIM}"  # v2x.observe; change when the observation changes
 CHECKPOINT_FILE = "checkpoint.msgpack"  # the trainer's whole state (zmerge_jax.training.checkpoint)
 POLICY_FILE = "policy.msgpack"
+BEST_POLICY_FILE = "best_policy.msgpack"   # the networks at the best in-training evaluation (training.loop)
 NEG_INF = -1e9  # the Q-value of a discrete action the method does not allow
 
 
@@ -182,10 +183,11 @@ def check_method(meta: dict, method: str | None, path: Path) -> None:
         raise CheckpointError(f"{path} holds a {meta.get('method')!r} policy, not {method!r}")
 
 
-def save_policy(run_dir: str | Path, cfg: Config, actor, q, step: int, pair: str | None = None) -> Path:
-    """Write ``policy.msgpack`` (the networks ``actor`` and ``q`` trained on ``cfg``) into ``run_dir``;
-    ``pair``: the token of the checkpoint it belongs to, if any (module docstring)."""
-    path = Path(run_dir) / POLICY_FILE
+def save_policy(run_dir: str | Path, cfg: Config, actor, q, step: int, pair: str | None = None,
+                name: str = POLICY_FILE) -> Path:
+    """Write ``name`` (default ``policy.msgpack``: the networks ``actor`` and ``q`` trained on ``cfg``) into
+    ``run_dir``; ``pair``: the token of the checkpoint it belongs to, if any (module docstring)."""
+    path = Path(run_dir) / name
     write_atomic(path, encode(file_meta(cfg, "policy", step, pair), {"actor": actor, "q": q}))
     return path
 

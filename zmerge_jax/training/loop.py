@@ -9,10 +9,14 @@
   ``reference.json``: the keep and rule policies on the same roads;
 - ``tb/``: the same scalars as TensorBoard event files;
 - ``checkpoint.msgpack`` / ``policy.msgpack`` every ``train.checkpoint_every`` steps, at the end, at the time
-  limit and on Ctrl-C (see ``checkpoint``); ``learning_curve.png`` and ``summary.json`` at the end.
+  limit and on Ctrl-C (see ``checkpoint``); ``learning_curve.png`` and ``summary.json`` at the end;
+- ``best_policy.msgpack``: the networks at the evaluation with the highest ``BEST_METRIC`` so far (a policy
+  file: ``zmerge eval|sumo-eval --checkpoint RUN/best_policy.msgpack``), so that a run whose greedy policy
+  falls off later in training (docs/results.md, *A longer budget*) keeps its best.
 
 ``resume=True`` continues from ``checkpoint.msgpack`` bit for bit (the PRNG key, buffer and environments are
-in it) and drops log rows written after that checkpoint.
+in it) and drops log rows written after that checkpoint (and ``best_policy.msgpack`` if it was written after
+it: the best is then counted again from the resumed step).
 """
 from __future__ import annotations
 
@@ -29,11 +33,13 @@ import yaml
 
 from zmerge_jax.config import Config, to_dict
 from zmerge_jax.metrics import accel_thresholds, summarize, summarize_agents
-from zmerge_jax.policy import CHECKPOINT_FILE, CheckpointError, load_policy
+from zmerge_jax.policy import (BEST_POLICY_FILE, CHECKPOINT_FILE, CheckpointError, load_policy, read_file,
+                               save_policy)
 from zmerge_jax.training import checkpoint
 from zmerge_jax.training.train import UPDATE_KEYS, Trainer
 
 HEADLINE = ("ramp_success_rate_pct", "average_speed_mps", "av_collision_rate_pct", "reward_per_agent_step")
+BEST_METRIC = "reward_per_agent_step"   # the evaluation figure that picks best_policy.msgpack: the objective itself
 
 
 def flat_summary(series: dict, num_envs: int, num_steps: int, step_length: float) -> dict:
@@ -106,6 +112,20 @@ def _config_differences(a: dict, b: dict, prefix="") -> list[str]:
     return out
 
 
+def best_so_far(out: Path) -> dict:
+    """{step, score} of ``out/best_policy.msgpack`` against ``eval.csv`` (already truncated to the run's step):
+    its row's ``BEST_METRIC``; a file whose step has no row (written after the checkpoint a resume starts
+    from) is removed, and the best counts from scratch."""
+    path = out / BEST_POLICY_FILE
+    if path.is_file():
+        step = read_file(path)[0]["step"]
+        score = [r[BEST_METRIC] for r in read_csv(out / "eval.csv") if int(r["step"]) == step]
+        if score:
+            return dict(step=step, score=score[-1])
+        path.unlink()
+    return dict(step=None, score=-math.inf)
+
+
 def evaluate_references(trainer: Trainer, key) -> dict:
     """The keep and rule policies on the evaluation roads (the same key as every evaluation)."""
     t = trainer.cfg.train
@@ -140,7 +160,7 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
     else:
         if (out / CHECKPOINT_FILE).exists():
             raise CheckpointError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
-        for p in (out / "train.csv", out / "eval.csv"):
+        for p in (out / "train.csv", out / "eval.csv", out / BEST_POLICY_FILE):
             p.unlink(missing_ok=True)
         ts = trainer.init(key)
     train_log, eval_log = CsvLog(out / "train.csv"), CsvLog(out / "eval.csv")
@@ -148,6 +168,7 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         train_log.truncate(int(ts.step))
         eval_log.truncate(int(ts.step))
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    best = best_so_far(out)
 
     ref_path = out / "reference.json"
     if ref_path.is_file():
@@ -175,6 +196,10 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         row = dict(step=step, wall_s=wall, **flat_summary(series, t.eval_envs, t.eval_steps, cfg.sim.step_length))
         eval_log.write(row)
         scalars("eval", row, step)
+        if row[BEST_METRIC] > best["score"]:
+            learner = jax.device_get(ts.learner)
+            save_policy(out, cfg, learner.actor, learner.q, step, name=BEST_POLICY_FILE)
+            best.update(step=step, score=row[BEST_METRIC])
         return row
 
     step = int(ts.step)
@@ -224,7 +249,9 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
                   + list(references.values()))
     summary = dict(run=str(out), method=cfg.env.method, step=int(ts.step), total_steps=t.total_steps,
                    stopped_by=stopped_by, wall_s=time.perf_counter() - wall0, final_eval=last_eval,
-                   references=references, beats_rule=beats(last_eval, references["rule"]), slot_starved=starved)
+                   references=references, beats_rule=beats(last_eval, references["rule"]), slot_starved=starved,
+                   best_eval=dict(step=best["step"], metric=BEST_METRIC, score=best["score"],
+                                  file=str(out / BEST_POLICY_FILE)))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     try:
         plot_learning_curves(out)

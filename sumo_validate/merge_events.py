@@ -12,18 +12,21 @@ its slot while it is on the road and leave a freed slot empty for a step); a ram
 step is on lane 0. Per ramp vehicle (``merger_records``), at the first step it is at or past the merging
 point (``road.merge_start``):
 
-- the lane-1 gap around it: from the nearest lane-1 follower's front bumper to the nearest lane-1 leader's
-  rear (``driver.length``), in m (inf where either is missing), and the follower's speed;
+- its own speed there; the lane-1 gap around it: from the nearest lane-1 follower's front bumper to the
+  nearest lane-1 leader's rear (``driver.length``), in m (inf where either is missing), and the follower's
+  speed;
 - whether it stops on the acceleration lane (below ``metrics.stop_speed``, the ramp-success definition of
-  docs/metrics.md) before it merges, and when; whether it merges, when and at what x.
+  docs/metrics.md) before it merges, when and where; whether it merges, when and at what x.
 
 Per run (``run_record``): the mean speed over the trajectory's vehicle-steps (a run at or above
-``merge_grid.FLOWING_SPEED`` kept flowing) and the time of the first stop (nan: none). What decides a run's
-regime is its first stop (docs/sim2sim.md 6.4): after it lane 1 breaks down in both simulators. The tables
-(``markdown``): per cell, the first stops and the regimes; then the mergers of the *flow phase* (those that
-reach the merging point before the run's first stop, the first stopper included) by lane-1 gap: how many
-meet each gap, and the share of those that stop, so that the two simulators' chance of a first stop can be
-read as (how often a merger meets each gap) x (how often it stops there).
+``merge_grid.FLOWING_SPEED`` kept flowing) and the time of the first stop (nan: none). A run's breakdown
+starts with a stop on the acceleration lane (docs/sim2sim.md 6.4), though not every first stop leads to one
+(6.7). The tables (``markdown``): per cell, the first stops and the regimes; each run's first stopper (what
+it met at the merging point, how long it took to stop and where); then the mergers of the *flow phase*
+(those that reach the merging point no later than the run's first stop, the first stopper included, and so
+also mergers queued behind it) by lane-1 gap: how many meet each gap, the share of those that stop, and
+their speed at the merging point, so that the two simulators' chance of a first stop can be read as (how
+often a merger meets each gap) x (how often it stops there).
 """
 from __future__ import annotations
 
@@ -90,9 +93,9 @@ def lane1_gap(x: np.ndarray, v: np.ndarray, lane: np.ndarray, active: np.ndarray
 
 
 def merger_records(traj, geo: Geometry) -> dict:
-    """Per ramp vehicle that reached the merging point: arrays ``t_mp`` (s), ``gap`` (m), ``follower_v``
-    (m/s), ``stopped`` (bool), ``t_stop`` (s, nan), ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m,
-    nan). ``traj``: one run's (T, N) arrays. The merging point is the first record at x >= merge_start (on
+    """Per ramp vehicle that reached the merging point: arrays ``t_mp`` (s), ``v_mp`` (its own speed there,
+    m/s), ``gap`` (m), ``follower_v`` (m/s), ``stopped`` (bool), ``t_stop`` (s, nan), ``x_stop`` (m, nan),
+    ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m, nan). ``traj``: one run's (T, N) arrays. The merging point is the first record at x >= merge_start (on
     lane 1 already where the vehicle crossed it and merged in one step)."""
     x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
     active = active.astype(bool)
@@ -112,10 +115,11 @@ def merger_records(traj, geo: Geometry) -> dict:
         before = slice(0, m) if m is not None else slice(None)
         stop = np.flatnonzero((ln[before] == 0) & (xs[before] >= geo.merge_start) & (vs[before] < geo.stop_speed))
         rows.append((
-            (k + 1) * dt, gap, fv, stop.size > 0, (t0 + int(stop[0]) + 1) * dt if stop.size else math.nan,
+            (k + 1) * dt, float(v[k, slot]), gap, fv, stop.size > 0,
+            (t0 + int(stop[0]) + 1) * dt if stop.size else math.nan, float(xs[stop[0]]) if stop.size else math.nan,
             m is not None, (t0 + m + 1) * dt if m is not None else math.nan,
             float(xs[m]) if m is not None else math.nan))
-    names = ("t_mp", "gap", "follower_v", "stopped", "t_stop", "merged", "t_merge", "x_merge")
+    names = ("t_mp", "v_mp", "gap", "follower_v", "stopped", "t_stop", "x_stop", "merged", "t_merge", "x_merge")
     cols = list(zip(*rows)) if rows else [()] * len(names)
     out = {n: np.asarray(c, np.float64) for n, c in zip(names, cols)}
     out["stopped"], out["merged"] = out["stopped"].astype(bool), out["merged"].astype(bool)
@@ -129,6 +133,15 @@ def run_record(traj, geo: Geometry) -> dict:
     speed = float(np.asarray(traj.v)[active].mean()) if active.any() else math.nan
     stops = rec["t_stop"][rec["stopped"]]
     return dict(mergers=rec, mean_speed=speed, first_stop=float(stops.min()) if stops.size else math.nan)
+
+
+def first_stopper(run: dict) -> dict | None:
+    """The record of ``run``'s first stopper (the merger whose stop is the run's first), None without a stop."""
+    rec = run["mergers"]
+    if not math.isfinite(run["first_stop"]):
+        return None
+    i = int(np.argmin(np.where(rec["stopped"], rec["t_stop"], np.inf)))
+    return {k: v[i] for k, v in rec.items()}
 
 
 def flow_phase(run: dict) -> dict:
@@ -146,9 +159,14 @@ def cell_stats(runs: list) -> dict:
     gap = np.concatenate([f["gap"] for f in flow]) if flow else np.zeros(0)
     stopped = np.concatenate([f["stopped"] for f in flow]) if flow else np.zeros(0, bool)
     fv = np.concatenate([f["follower_v"] for f in flow]) if flow else np.zeros(0)
+    v_mp = np.concatenate([f["v_mp"] for f in flow]) if flow else np.zeros(0)
+    x_stop = np.concatenate([f["x_stop"] for f in flow]) if flow else np.zeros(0)
     bins = np.digitize(gap, GAP_EDGES[1:-1])
     finite = gap[np.isfinite(gap)]
     with_stop = first[np.isfinite(first)]
+    firsts = [f for f in (first_stopper(r) for r in runs) if f is not None]
+    f_gap = np.array([f["gap"] for f in firsts])
+    f_fin = f_gap[np.isfinite(f_gap)]
     return dict(
         runs=len(runs), flowing=int((speed >= mg.FLOWING_SPEED).sum()), no_stop=int(np.isnan(first).sum()),
         first_stop_q={q: float(np.percentile(with_stop, q)) if with_stop.size else math.nan for q in QUANTILES},
@@ -156,8 +174,23 @@ def cell_stats(runs: list) -> dict:
             (r["first_stop"] if math.isfinite(r["first_stop"]) else mg.DURATION) for r in runs) / 60.0),
         gap_q={q: float(np.percentile(finite, q)) if finite.size else math.nan for q in QUANTILES},
         follower_v_median=float(np.nanmedian(fv)) if np.isfinite(fv).any() else math.nan,
-        per_bin=[dict(mergers=int((bins == b).sum()), stopped=int(stopped[bins == b].sum()))
+        v_mp_q={q: float(np.percentile(v_mp, q)) if v_mp.size else math.nan for q in QUANTILES},
+        x_stop_median=float(np.nanmedian(x_stop)) if np.isfinite(x_stop).any() else math.nan,
+        first_stopper=dict(
+            runs=len(firsts), gap_q={q: float(np.percentile(f_fin, q)) if f_fin.size else math.nan for q in QUANTILES},
+            gap_ample=int((f_gap >= GAP_EDGES[-2]).sum()),
+            v_mp_median=_median(np.array([f["v_mp"] for f in firsts])),
+            follower_v_median=float(np.nanmedian([f["follower_v"] for f in firsts])) if firsts else math.nan,
+            to_stop_median=_median(np.array([f["t_stop"] - f["t_mp"] for f in firsts])),
+            x_stop_median=_median(np.array([f["x_stop"] for f in firsts]))),
+        per_bin=[dict(mergers=int((bins == b).sum()), stopped=int(stopped[bins == b].sum()),
+                      v_mp_stopped=_median(v_mp[(bins == b) & stopped]),
+                      v_mp_not_stopped=_median(v_mp[(bins == b) & ~stopped]))
                  for b in range(len(GAP_EDGES) - 1)])
+
+
+def _median(a: np.ndarray) -> float:
+    return float(np.median(a)) if a.size else math.nan
 
 
 def bin_label(b: int) -> str:
@@ -171,14 +204,26 @@ def markdown(stats: dict) -> str:
         return " / ".join("nan" if math.isnan(d[k]) else fmt.format(d[k]) for k in QUANTILES)
 
     lines = ["| cell | side | runs | flowing | no stop in 300 s | first stop p10 / p50 / p90, s | flow-phase mergers "
-             "(per min) | lane-1 gap at MP p10 / p50 / p90, m | follower speed p50, m/s |",
-             "|---|---|---:|---:|---:|---|---:|---|---:|"]
+             "(per min) | lane-1 gap at MP p10 / p50 / p90, m | follower speed p50, m/s | merger speed at MP p10 / p50 / "
+             "p90, m/s | stop x p50, m |",
+             "|---|---|---:|---:|---:|---|---:|---|---:|---|---:|"]
     for cell, sides in stats.items():
         for side in ("sumo", "fast"):
             s = sides[side]
             rate = s["flow_mergers"] / s["flow_minutes"] if s["flow_minutes"] > 0 else math.nan
             lines.append(f"| {cell} | {side} | {s['runs']} | {s['flowing']} | {s['no_stop']} | {q(s['first_stop_q'])} | "
-                         f"{s['flow_mergers']} ({rate:.1f}) | {q(s['gap_q'], '{:.1f}')} | {s['follower_v_median']:.1f} |")
+                         f"{s['flow_mergers']} ({rate:.1f}) | {q(s['gap_q'], '{:.1f}')} | {s['follower_v_median']:.1f} | "
+                         f"{q(s['v_mp_q'], '{:.1f}')} | {s['x_stop_median']:.0f} |")
+    lines += ["", "Each run's first stopper (the merger whose stop is the run's first): at the merging point and after:", "",
+              f"| cell | side | runs with a stop | lane-1 gap at MP p10 / p50 / p90 (finite), m | gap >= {GAP_EDGES[-2]:g} m "
+              "or open | its speed at MP p50, m/s | follower speed p50, m/s | MP to stop p50, s | stop x p50, m |",
+              "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+    for cell, sides in stats.items():
+        for side in ("sumo", "fast"):
+            f = sides[side]["first_stopper"]
+            lines.append(f"| {cell} | {side} | {f['runs']} | {q(f['gap_q'], '{:.1f}')} | {f['gap_ample']} | "
+                         f"{f['v_mp_median']:.1f} | {f['follower_v_median']:.1f} | {f['to_stop_median']:.1f} | "
+                         f"{f['x_stop_median']:.0f} |")
     lines += ["", "Flow-phase mergers by the lane-1 gap they meet at the merging point: share of them, % / of those "
               "that stop, % (count), SUMO | fast:", "",
               "| cell | " + " | ".join(bin_label(b) for b in range(len(GAP_EDGES) - 1)) + " |",
@@ -193,6 +238,13 @@ def markdown(stats: dict) -> str:
                 stop = 100.0 * pb["stopped"] / pb["mergers"] if pb["mergers"] else math.nan
                 parts.append(f"{share:.0f} / {stop:.0f} ({pb['stopped']}/{pb['mergers']})")
             cols.append(" \\| ".join(parts))
+        lines.append(f"| {cell} | " + " | ".join(cols) + " |")
+    lines += ["", "The same mergers' median speed at the merging point, m/s: of those that stop / of those that do not, "
+              "SUMO | fast:", "", lines[-len(stats) - 2], lines[-len(stats) - 1]]
+    for cell, sides in stats.items():
+        cols = [" \\| ".join(f"{sides[side]['per_bin'][b]['v_mp_stopped']:.1f} / "
+                              f"{sides[side]['per_bin'][b]['v_mp_not_stopped']:.1f}" for side in ("sumo", "fast"))
+                for b in range(len(GAP_EDGES) - 1)]
         lines.append(f"| {cell} | " + " | ".join(cols) + " |")
     return "\n".join(lines) + "\n"
 

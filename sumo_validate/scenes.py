@@ -1,6 +1,6 @@
 """Merge scenes: one ramp vehicle and a scripted lane-1 stream, the same in zmerge_jax and in SUMO.
 
-    python -m sumo_validate.parity scenes [--json] [--only NAME ...] [--markdown F [--before JSON]]
+    python -m sumo_validate.parity scenes [--json] [--only NAME ...] [--sweep] [--markdown F [--before JSON]]
 
 Each scene is deterministic (no random arrivals, every vehicle placed by hand) and plays on the config's
 road with one mainline lane (``road.mainline_lanes=1``) shifted ``SHIFT`` m downstream and a longer exit
@@ -94,6 +94,16 @@ SCENES = (
     Scene("standing-fast-ample", 25.0, 120.0, 0.0, count=8),
     Scene("standing-slow-ample", 10.0, 40.0, 0.0),
 )
+
+
+# A development family beside the 14 scenes (``--sweep``; docs/sim2sim.md 6.4 and 6.7): regular streams around the
+# merging point's typical state in HV traffic (streams 25 to 30 m/s, gaps 38 to 75 m, the merger at 22 or 25 m/s,
+# near the follower or near the leader of its gap), where a merger that meets an ample gap may still stop.
+SWEEP = tuple(
+    [Scene(f"sweep-u25-g{g:g}-m{m:g}-p{p:g}", 25.0, float(g), float(m), phase=p)
+     for g in (38, 42, 46, 50, 55) for m in (22, 25) for p in (0.3, 0.6)]
+    + [Scene(f"sweep-u{u:g}-g{g:g}-m25-p{p:g}", float(u), float(g), 25.0, phase=p)
+       for u in (25, 28, 30) for g in (55, 65, 75) for p in (0.3, 0.6) if (u, g) != (25, 55)])
 
 
 def scene_config(cfg: Config) -> Config:
@@ -282,10 +292,10 @@ def compare(a: dict, b: dict) -> dict:
 
 
 def run(config: str | Path = DEFAULT_CONFIG, overrides: tuple = (), names=None,
-        settings: SumoSettings = SumoSettings()) -> dict:
-    """All scenes (or those named) in both simulators: per scene both outcomes and their comparison."""
+        settings: SumoSettings = SumoSettings(), family: tuple = SCENES) -> dict:
+    """All scenes of ``family`` (or those named) in both simulators: per scene both outcomes and their comparison."""
     cfg = scene_config(load_config(config, list(overrides)))
-    scenes = [s for s in SCENES if not names or s.name in names]
+    scenes = [s for s in family if not names or s.name in names]
     if not scenes:
         raise ValueError(f"no scene named {names}; scenes: {', '.join(s.name for s in SCENES)}")
     fast = run_zmerge(scenes, cfg)
@@ -350,9 +360,10 @@ def main(argv=None) -> int:
     parser.add_argument("--markdown", default=None, help="also write the table here")
     parser.add_argument("--before", default=None, help="a --json output of another model, shown beside")
     parser.add_argument("--only", nargs="*", default=None, help="scene names (default: all)")
+    parser.add_argument("--sweep", action="store_true", help="the development family SWEEP instead of the 14 scenes")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="key=value config override")
     args = parser.parse_args(argv)
-    result = run(args.config, tuple(args.overrides), args.only)
+    result = run(args.config, tuple(args.overrides), args.only, family=SWEEP if args.sweep else SCENES)
     print(json.dumps(result, indent=2, default=float) if args.json else report(result))
     if args.markdown:
         before = json.loads(Path(args.before).read_text()) if args.before else None

@@ -4,7 +4,8 @@ import math
 import jax
 import numpy as np
 
-from sumo_validate.merge_events import Geometry, cell_stats, flow_phase, merger_records, run_record, vehicle_spans
+from sumo_validate.merge_events import (Geometry, cell_stats, first_stopper, flow_phase, markdown, merger_records,
+                                        run_record, vehicle_spans)
 from zmerge_jax.calibration import simulate, stack
 from zmerge_jax.rollout import Trajectory
 
@@ -33,11 +34,16 @@ def test_a_merger_that_stops_then_merges_into_the_lane1_gap_it_met():
     rec = merger_records(Trajectory(x, v, lane, np.ones((T, 4), bool)), GEO)
     assert rec["t_mp"].tolist() == [0.2]
     assert rec["gap"][0] == 232.0 - 5.0 - 182.0 and rec["follower_v"][0] == 20.0
-    assert rec["stopped"].tolist() == [True] and math.isclose(rec["t_stop"][0], 0.4)
+    assert rec["v_mp"][0] == 5.0
+    assert rec["stopped"].tolist() == [True] and math.isclose(rec["t_stop"][0], 0.4) and rec["x_stop"][0] == 201.0
     assert rec["merged"].tolist() == [True] and math.isclose(rec["t_merge"][0], 0.6) and rec["x_merge"][0] == 203.0
     run = run_record(Trajectory(x, v, lane, np.ones((T, 4), bool)), GEO)
     assert math.isclose(run["first_stop"], 0.4)
     assert flow_phase(run)["t_mp"].size == 1  # it reached the MP before its own stop
+    first = first_stopper(run)
+    assert first["x_stop"] == 201.0 and first["gap"] == 45.0
+    stats = cell_stats([run])
+    assert stats["first_stopper"]["runs"] == 1 and stats["first_stopper"]["to_stop_median"] == 0.4 - 0.2
 
 
 def test_merges_counted_from_the_fast_trajectory_equal_the_simulators_merge_events(small, default_cfg):
@@ -53,3 +59,4 @@ def test_merges_counted_from_the_fast_trajectory_equal_the_simulators_merge_even
     assert merged == int(np.asarray(metrics["merges"]).sum())
     stats = cell_stats(runs)
     assert stats["runs"] == 2 and sum(b["mergers"] for b in stats["per_bin"]) == stats["flow_mergers"]
+    assert "merger speed at MP" in markdown({"cell": {"sumo": stats, "fast": stats}})

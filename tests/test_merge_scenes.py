@@ -46,6 +46,18 @@ def test_merge_scenes_agree_with_sumo(scene_results):
             assert r["merge_dx"] <= scenes.MERGE_X_TOLERANCE
 
 
+def test_an_ample_gap_can_end_at_the_dead_end_in_both_simulators(tmp_path):
+    """Two scenes of the development family (docs/sim2sim.md 6.7): a 75 m gap with the merger near its leader, and
+    a 65 m gap in a stream 3 m/s faster than the merger near its follower: in SUMO, and the same in the fast model,
+    the merger rides to the dead end and stops, its follower braking with it, then merges into that gap."""
+    names = ["sweep-u25-g75-m25-p0.6", "sweep-u28-g65-m25-p0.6"]
+    res = scenes.run(DEFAULT_CONFIG, names=names, settings=SumoSettings(cache_dir=str(tmp_path)), family=scenes.SWEEP)
+    assert len({s.name for s in scenes.SWEEP}) == len(scenes.SWEEP) == 36 and res["total"] == 2
+    for r in res["scenes"]:
+        assert r["sumo"]["stopped"] and r["sumo"]["merged"] and r["sumo"]["gap"] == 2, scenes.report(res)
+        assert r["agree"], scenes.report(res)
+
+
 def test_scenes_vmapped_equal_one_at_a_time():
     cfg = scenes.scene_config(load_config(DEFAULT_CONFIG))
     pick = [s for s in scenes.SCENES if s.name in ("standing-jam", "mid-tight")]

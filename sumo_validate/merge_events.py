@@ -25,7 +25,7 @@ starts with a stop on the acceleration lane (docs/sim2sim.md 6.4), though not ev
 it met at the merging point, how long it took to stop and where); then the mergers of the *flow phase*
 (those that reach the merging point no later than the run's first stop, the first stopper included, and so
 also mergers queued behind it) by lane-1 gap: how many meet each gap, the share of those that stop, and
-their speed at the merging point, so that the two simulators' chance of a first stop can be read as (how
+their speed at the merging point; those meeting an ample gap by their phase in it; so that the two simulators' chance of a first stop can be read as (how
 often a merger meets each gap) x (how often it stops there).
 """
 from __future__ import annotations
@@ -45,6 +45,8 @@ from sumo_validate import merge_grid as mg
 
 GAP_EDGES = (0.0, 20.0, 40.0, 55.0, 70.0, math.inf)   # m, lane-1 bumper gap bins at the merging point
 QUANTILES = (10, 50, 90)
+PHASE_EDGES = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)           # the merger's phase in its gap, near the follower .. leader
+AMPLE_GAP = 55.0                                      # m, the phase table's gaps (GAP_EDGES' upper bins)
 REUSE_DROP = 1.0                                     # m
 
 
@@ -79,22 +81,24 @@ def vehicle_spans(active: np.ndarray, x: np.ndarray) -> list:
 
 
 def lane1_gap(x: np.ndarray, v: np.ndarray, lane: np.ndarray, active: np.ndarray, slot: int, length: float):
-    """``(gap, follower speed)`` on lane 1 around vehicle ``slot`` at one step (slot arrays (N,)), the vehicle
-    itself left out: from the nearest follower's front bumper to the nearest leader's rear, m (inf where
-    either is missing; the speed nan where there is no follower)."""
+    """``(gap, follower speed, phase)`` on lane 1 around vehicle ``slot`` at one step (slot arrays (N,)), the
+    vehicle itself left out: from the nearest follower's front bumper to the nearest leader's rear, m (inf
+    where either is missing; the speed nan where there is no follower); the phase is where the vehicle's front
+    sits between the follower's and the leader's fronts, 0 to 1 (``scenes.Scene.phase``; nan without both)."""
     x_m = float(x[slot])
     on1 = active & (lane == 1)
     on1[slot] = False
     ahead, behind = on1 & (x >= x_m), on1 & (x < x_m)
     fv = float(v[behind][np.argmax(x[behind])]) if behind.any() else math.nan
     if not ahead.any() or not behind.any():
-        return math.inf, fv
-    return float(x[ahead].min()) - length - float(x[behind].max()), fv
+        return math.inf, fv, math.nan
+    x_l, x_f = float(x[ahead].min()), float(x[behind].max())
+    return x_l - length - x_f, fv, (x_m - x_f) / max(x_l - x_f, 1e-9)
 
 
 def merger_records(traj, geo: Geometry) -> dict:
     """Per ramp vehicle that reached the merging point: arrays ``t_mp`` (s), ``v_mp`` (its own speed there,
-    m/s), ``gap`` (m), ``follower_v`` (m/s), ``stopped`` (bool), ``t_stop`` (s, nan), ``x_stop`` (m, nan),
+    m/s), ``gap`` (m), ``follower_v`` (m/s), ``phase`` (``lane1_gap``), ``stopped`` (bool), ``t_stop`` (s, nan), ``x_stop`` (m, nan),
     ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m, nan). ``traj``: one run's (T, N) arrays. The merging point is the first record at x >= merge_start (on
     lane 1 already where the vehicle crossed it and merged in one step)."""
     x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
@@ -109,17 +113,17 @@ def merger_records(traj, geo: Geometry) -> dict:
         if at_mp.size == 0:
             continue
         k = t0 + int(at_mp[0])
-        gap, fv = lane1_gap(x[k], v[k], lane[k], active[k], slot, geo.length)
+        gap, fv, phase = lane1_gap(x[k], v[k], lane[k], active[k], slot, geo.length)
         on1 = np.flatnonzero(ln == 1)
         m = int(on1[0]) if on1.size else None
         before = slice(0, m) if m is not None else slice(None)
         stop = np.flatnonzero((ln[before] == 0) & (xs[before] >= geo.merge_start) & (vs[before] < geo.stop_speed))
         rows.append((
-            (k + 1) * dt, float(v[k, slot]), gap, fv, stop.size > 0,
+            (k + 1) * dt, float(v[k, slot]), gap, fv, phase, stop.size > 0,
             (t0 + int(stop[0]) + 1) * dt if stop.size else math.nan, float(xs[stop[0]]) if stop.size else math.nan,
             m is not None, (t0 + m + 1) * dt if m is not None else math.nan,
             float(xs[m]) if m is not None else math.nan))
-    names = ("t_mp", "v_mp", "gap", "follower_v", "stopped", "t_stop", "x_stop", "merged", "t_merge", "x_merge")
+    names = ("t_mp", "v_mp", "gap", "follower_v", "phase", "stopped", "t_stop", "x_stop", "merged", "t_merge", "x_merge")
     cols = list(zip(*rows)) if rows else [()] * len(names)
     out = {n: np.asarray(c, np.float64) for n, c in zip(names, cols)}
     out["stopped"], out["merged"] = out["stopped"].astype(bool), out["merged"].astype(bool)
@@ -161,6 +165,9 @@ def cell_stats(runs: list) -> dict:
     fv = np.concatenate([f["follower_v"] for f in flow]) if flow else np.zeros(0)
     v_mp = np.concatenate([f["v_mp"] for f in flow]) if flow else np.zeros(0)
     x_stop = np.concatenate([f["x_stop"] for f in flow]) if flow else np.zeros(0)
+    phase = np.concatenate([f["phase"] for f in flow]) if flow else np.zeros(0)
+    ample = np.isfinite(gap) & (gap >= AMPLE_GAP)
+    pbins = np.digitize(phase, PHASE_EDGES[1:-1])
     bins = np.digitize(gap, GAP_EDGES[1:-1])
     finite = gap[np.isfinite(gap)]
     with_stop = first[np.isfinite(first)]
@@ -183,6 +190,8 @@ def cell_stats(runs: list) -> dict:
             follower_v_median=float(np.nanmedian([f["follower_v"] for f in firsts])) if firsts else math.nan,
             to_stop_median=_median(np.array([f["t_stop"] - f["t_mp"] for f in firsts])),
             x_stop_median=_median(np.array([f["x_stop"] for f in firsts]))),
+        per_phase=[dict(mergers=int((ample & (pbins == b)).sum()), stopped=int((ample & (pbins == b) & stopped).sum()))
+                   for b in range(len(PHASE_EDGES) - 1)],
         per_bin=[dict(mergers=int((bins == b).sum()), stopped=int(stopped[bins == b].sum()),
                       v_mp_stopped=_median(v_mp[(bins == b) & stopped]),
                       v_mp_not_stopped=_median(v_mp[(bins == b) & ~stopped]))
@@ -199,7 +208,7 @@ def bin_label(b: int) -> str:
 
 
 def markdown(stats: dict) -> str:
-    """``stats``: {cell: {"sumo": cell_stats, "fast": cell_stats}} -> two markdown tables."""
+    """``stats``: {cell: {"sumo": cell_stats, "fast": cell_stats}} -> the markdown tables (module docstring)."""
     def q(d, fmt="{:.0f}"):
         return " / ".join("nan" if math.isnan(d[k]) else fmt.format(d[k]) for k in QUANTILES)
 
@@ -228,17 +237,7 @@ def markdown(stats: dict) -> str:
               "that stop, % (count), SUMO | fast:", "",
               "| cell | " + " | ".join(bin_label(b) for b in range(len(GAP_EDGES) - 1)) + " |",
               "|---|" + "---|" * (len(GAP_EDGES) - 1)]
-    for cell, sides in stats.items():
-        cols = []
-        for b in range(len(GAP_EDGES) - 1):
-            parts = []
-            for side in ("sumo", "fast"):
-                s, pb = sides[side], sides[side]["per_bin"][b]
-                share = 100.0 * pb["mergers"] / s["flow_mergers"] if s["flow_mergers"] else math.nan
-                stop = 100.0 * pb["stopped"] / pb["mergers"] if pb["mergers"] else math.nan
-                parts.append(f"{share:.0f} / {stop:.0f} ({pb['stopped']}/{pb['mergers']})")
-            cols.append(" \\| ".join(parts))
-        lines.append(f"| {cell} | " + " | ".join(cols) + " |")
+    lines += _share_rows(stats, "per_bin")
     lines += ["", "The same mergers' median speed at the merging point, m/s: of those that stop / of those that do not, "
               "SUMO | fast:", "", lines[-len(stats) - 2], lines[-len(stats) - 1]]
     for cell, sides in stats.items():
@@ -246,7 +245,32 @@ def markdown(stats: dict) -> str:
                               f"{sides[side]['per_bin'][b]['v_mp_not_stopped']:.1f}" for side in ("sumo", "fast"))
                 for b in range(len(GAP_EDGES) - 1)]
         lines.append(f"| {cell} | " + " | ".join(cols) + " |")
+    plabels = [f"{PHASE_EDGES[b]:.2f}-{PHASE_EDGES[b + 1]:.2f}" for b in range(len(PHASE_EDGES) - 1)]
+    lines += ["", f"Flow-phase mergers meeting a lane-1 gap of {AMPLE_GAP:g} m or more (both neighbours present) by "
+              "their phase in it (0: at the follower, 1: at the leader): share of them, % / of those that stop, % "
+              "(count), SUMO | fast:", "", "| cell | " + " | ".join(plabels) + " |",
+              "|---|" + "---|" * len(plabels)]
+    lines += _share_rows(stats, "per_phase")
     return "\n".join(lines) + "\n"
+
+
+def _share_rows(stats: dict, key: str) -> list:
+    """Rows of a table of ``cell_stats[key]`` bins: per bin, its share of the bins' mergers and the share of them
+    that stop (with the counts), SUMO | fast."""
+    rows = []
+    for cell, sides in stats.items():
+        cols = []
+        for b in range(len(sides["sumo"][key])):
+            parts = []
+            for side in ("sumo", "fast"):
+                bins = sides[side][key]
+                total, pb = sum(c["mergers"] for c in bins), bins[b]
+                share = 100.0 * pb["mergers"] / total if total else math.nan
+                stop = 100.0 * pb["stopped"] / pb["mergers"] if pb["mergers"] else math.nan
+                parts.append(f"{share:.0f} / {stop:.0f} ({pb['stopped']}/{pb['mergers']})")
+            cols.append(" \\| ".join(parts))
+        rows.append(f"| {cell} | " + " | ".join(cols) + " |")
+    return rows
 
 
 # --------------------------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ def test_a_merger_that_stops_then_merges_into_the_lane1_gap_it_met():
     rec = merger_records(Trajectory(x, v, lane, np.ones((T, 4), bool)), GEO)
     assert rec["t_mp"].tolist() == [0.2]
     assert rec["gap"][0] == 232.0 - 5.0 - 182.0 and rec["follower_v"][0] == 20.0
-    assert rec["v_mp"][0] == 5.0
+    assert rec["v_mp"][0] == 5.0 and math.isclose(rec["phase"][0], (200.5 - 182.0) / (232.0 - 182.0))
     assert rec["stopped"].tolist() == [True] and math.isclose(rec["t_stop"][0], 0.4) and rec["x_stop"][0] == 201.0
     assert rec["merged"].tolist() == [True] and math.isclose(rec["t_merge"][0], 0.6) and rec["x_merge"][0] == 203.0
     run = run_record(Trajectory(x, v, lane, np.ones((T, 4), bool)), GEO)
@@ -44,6 +44,9 @@ def test_a_merger_that_stops_then_merges_into_the_lane1_gap_it_met():
     assert first["x_stop"] == 201.0 and first["gap"] == 45.0
     stats = cell_stats([run])
     assert stats["first_stopper"]["runs"] == 1 and stats["first_stopper"]["to_stop_median"] == 0.4 - 0.2
+    assert [c["mergers"] for c in stats["per_phase"]] == [0, 0, 0]  # a 45 m gap is not ample (AMPLE_GAP)
+    wide = dict(run, mergers=dict(run["mergers"], gap=np.array([60.0])))
+    assert [(c["mergers"], c["stopped"]) for c in cell_stats([wide])["per_phase"]] == [(0, 0), (1, 1), (0, 0)]
 
 
 def test_merges_counted_from_the_fast_trajectory_equal_the_simulators_merge_events(small, default_cfg):

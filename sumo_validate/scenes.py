@@ -297,7 +297,7 @@ def run(config: str | Path = DEFAULT_CONFIG, overrides: tuple = (), names=None,
     cfg = scene_config(load_config(config, list(overrides)))
     scenes = [s for s in family if not names or s.name in names]
     if not scenes:
-        raise ValueError(f"no scene named {names}; scenes: {', '.join(s.name for s in SCENES)}")
+        raise ValueError(f"no scene named {names}; scenes: {', '.join(s.name for s in family)}")
     fast = run_zmerge(scenes, cfg)
     rows = []
     for scene in scenes:

@@ -25,8 +25,9 @@ starts with a stop on the acceleration lane (docs/sim2sim.md 6.4), though not ev
 it met at the merging point, how long it took to stop and where); then the mergers of the *flow phase*
 (those that reach the merging point no later than the run's first stop, the first stopper included, and so
 also mergers queued behind it) by lane-1 gap: how many meet each gap, the share of those that stop, and
-their speed at the merging point; those meeting an ample gap by their phase in it; so that the two simulators' chance of a first stop can be read as (how
-often a merger meets each gap) x (how often it stops there).
+their speed at the merging point; those meeting an ample gap by their phase in it; so that the two
+simulators' chance of a first stop can be read as (how often a merger meets each gap) x (how often it stops
+there).
 """
 from __future__ import annotations
 
@@ -98,9 +99,10 @@ def lane1_gap(x: np.ndarray, v: np.ndarray, lane: np.ndarray, active: np.ndarray
 
 def merger_records(traj, geo: Geometry) -> dict:
     """Per ramp vehicle that reached the merging point: arrays ``t_mp`` (s), ``v_mp`` (its own speed there,
-    m/s), ``gap`` (m), ``follower_v`` (m/s), ``phase`` (``lane1_gap``), ``stopped`` (bool), ``t_stop`` (s, nan), ``x_stop`` (m, nan),
-    ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m, nan). ``traj``: one run's (T, N) arrays. The merging point is the first record at x >= merge_start (on
-    lane 1 already where the vehicle crossed it and merged in one step)."""
+    m/s), ``gap`` (m), ``follower_v`` (m/s), ``phase`` (``lane1_gap``), ``stopped`` (bool), ``t_stop`` (s, nan),
+    ``x_stop`` (m, nan), ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m, nan). ``traj``: one run's
+    (T, N) arrays. The merging point is the first record at x >= merge_start (on lane 1 already where the
+    vehicle crossed it and merged in one step)."""
     x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
     active = active.astype(bool)
     dt = geo.step_length
@@ -123,7 +125,8 @@ def merger_records(traj, geo: Geometry) -> dict:
             (t0 + int(stop[0]) + 1) * dt if stop.size else math.nan, float(xs[stop[0]]) if stop.size else math.nan,
             m is not None, (t0 + m + 1) * dt if m is not None else math.nan,
             float(xs[m]) if m is not None else math.nan))
-    names = ("t_mp", "v_mp", "gap", "follower_v", "phase", "stopped", "t_stop", "x_stop", "merged", "t_merge", "x_merge")
+    names = ("t_mp", "v_mp", "gap", "follower_v", "phase", "stopped", "t_stop", "x_stop", "merged", "t_merge",
+             "x_merge")
     cols = list(zip(*rows)) if rows else [()] * len(names)
     out = {n: np.asarray(c, np.float64) for n, c in zip(names, cols)}
     out["stopped"], out["merged"] = out["stopped"].astype(bool), out["merged"].astype(bool)
@@ -160,12 +163,13 @@ def cell_stats(runs: list) -> dict:
     first = np.array([r["first_stop"] for r in runs])
     speed = np.array([r["mean_speed"] for r in runs])
     flow = [flow_phase(r) for r in runs]
-    gap = np.concatenate([f["gap"] for f in flow]) if flow else np.zeros(0)
-    stopped = np.concatenate([f["stopped"] for f in flow]) if flow else np.zeros(0, bool)
-    fv = np.concatenate([f["follower_v"] for f in flow]) if flow else np.zeros(0)
-    v_mp = np.concatenate([f["v_mp"] for f in flow]) if flow else np.zeros(0)
-    x_stop = np.concatenate([f["x_stop"] for f in flow]) if flow else np.zeros(0)
-    phase = np.concatenate([f["phase"] for f in flow]) if flow else np.zeros(0)
+
+    def pooled(key):
+        return np.concatenate([f[key] for f in flow]) if flow else np.zeros(0)
+
+    gap, stopped, fv, v_mp, x_stop, phase = (pooled(k) for k in ("gap", "stopped", "follower_v", "v_mp", "x_stop",
+                                                                  "phase"))
+    stopped = stopped.astype(bool)
     ample = np.isfinite(gap) & (gap >= AMPLE_GAP)
     pbins = np.digitize(phase, PHASE_EDGES[1:-1])
     bins = np.digitize(gap, GAP_EDGES[1:-1])
@@ -176,22 +180,22 @@ def cell_stats(runs: list) -> dict:
     f_fin = f_gap[np.isfinite(f_gap)]
     return dict(
         runs=len(runs), flowing=int((speed >= mg.FLOWING_SPEED).sum()), no_stop=int(np.isnan(first).sum()),
-        first_stop_q={q: float(np.percentile(with_stop, q)) if with_stop.size else math.nan for q in QUANTILES},
+        first_stop_q=_quantiles(with_stop),
         flow_mergers=int(gap.size), flow_minutes=float(sum(
             (r["first_stop"] if math.isfinite(r["first_stop"]) else mg.DURATION) for r in runs) / 60.0),
-        gap_q={q: float(np.percentile(finite, q)) if finite.size else math.nan for q in QUANTILES},
+        gap_q=_quantiles(finite),
         follower_v_median=float(np.nanmedian(fv)) if np.isfinite(fv).any() else math.nan,
-        v_mp_q={q: float(np.percentile(v_mp, q)) if v_mp.size else math.nan for q in QUANTILES},
+        v_mp_q=_quantiles(v_mp),
         x_stop_median=float(np.nanmedian(x_stop)) if np.isfinite(x_stop).any() else math.nan,
         first_stopper=dict(
-            runs=len(firsts), gap_q={q: float(np.percentile(f_fin, q)) if f_fin.size else math.nan for q in QUANTILES},
+            runs=len(firsts), gap_q=_quantiles(f_fin),
             gap_ample=int((f_gap >= GAP_EDGES[-2]).sum()),
             v_mp_median=_median(np.array([f["v_mp"] for f in firsts])),
             follower_v_median=float(np.nanmedian([f["follower_v"] for f in firsts])) if firsts else math.nan,
             to_stop_median=_median(np.array([f["t_stop"] - f["t_mp"] for f in firsts])),
             x_stop_median=_median(np.array([f["x_stop"] for f in firsts]))),
-        per_phase=[dict(mergers=int((ample & (pbins == b)).sum()), stopped=int((ample & (pbins == b) & stopped).sum()))
-                   for b in range(len(PHASE_EDGES) - 1)],
+        per_phase=[dict(mergers=int((ample & (pbins == b)).sum()),
+                        stopped=int((ample & (pbins == b) & stopped).sum())) for b in range(len(PHASE_EDGES) - 1)],
         per_bin=[dict(mergers=int((bins == b).sum()), stopped=int(stopped[bins == b].sum()),
                       v_mp_stopped=_median(v_mp[(bins == b) & stopped]),
                       v_mp_not_stopped=_median(v_mp[(bins == b) & ~stopped]))
@@ -200,6 +204,11 @@ def cell_stats(runs: list) -> dict:
 
 def _median(a: np.ndarray) -> float:
     return float(np.median(a)) if a.size else math.nan
+
+
+def _quantiles(a: np.ndarray) -> dict:
+    """{q: the q-th percentile of ``a``} over ``QUANTILES`` (nan for an empty ``a``)."""
+    return {q: float(np.percentile(a, q)) if a.size else math.nan for q in QUANTILES}
 
 
 def bin_label(b: int) -> str:

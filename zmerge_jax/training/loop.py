@@ -197,8 +197,8 @@ def run_training(cfg: Config, out_dir: str | Path, resume: bool = False, progres
         eval_log.write(row)
         scalars("eval", row, step)
         if row[BEST_METRIC] > best["score"]:
-            learner = jax.device_get(ts.learner)
-            save_policy(out, cfg, learner.actor, learner.q, step, name=BEST_POLICY_FILE)
+            actor, q = jax.device_get((ts.learner.actor, ts.learner.q))
+            save_policy(out, cfg, actor, q, step, name=BEST_POLICY_FILE)
             best.update(step=step, score=row[BEST_METRIC])
         return row
 

@@ -40,7 +40,7 @@ driver:                     # SUMO defaults for IDM; LC2013-like lane changing
   keep_right_acceptance_time: 7.0
   overtake_right: false
   congested_speed: 16.6667
-  no_pass_right: follow      # no overtaking on the right: follow (a safe gap) | lc2013 (SUMO's form, docs/model.md)
+  no_pass_right: lc2013      # no overtaking on the right: lc2013 (SUMO's form, docs/model.md) | follow (a safe gap, the model before 2026-12-20)
   sigma: 0.5                # Krauss dawdling (driver.model=krauss only; SUMO's default)
 sim:
   step_length: 0.1

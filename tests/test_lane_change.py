@@ -153,31 +153,34 @@ def test_keep_right_desire_is_lc2013s_legacy_acceptance(small, quiet_params):
     assert float(new.vehicles.keep_right[0]) == pytest.approx(expected, rel=1e-4)
 
 
-def test_no_overtaking_on_the_right(small, quiet_params):
-    sim, _, step = small
-    state = sim.state_from_arrays(quiet_params, [60.0, 75.0], [30.0, 20.0], [1, 2])
-    new, _ = step(KEY, state, quiet_params)
-    allowed = quiet_params.replace(driver=quiet_params.driver.replace(overtake_right=jnp.float32(1.0)))
-    free, _ = step(KEY, state, allowed)
-    assert float(new.vehicles.v[0]) < 30.0 - 0.1      # brakes behind the slower left-lane car
-    assert float(free.vehicles.v[0]) >= 30.0          # with overtake_right it keeps its speed (or speeds up)
-
-
 @pytest.fixture(scope="module")
-def small_lc2013():
-    """(sim, params, jitted step) of ``small`` with ``driver.no_pass_right=lc2013``, no arrivals."""
+def small_follow():
+    """(sim, params, jitted step) of ``small`` with ``driver.no_pass_right=follow`` (the form before 2026-12-20), no
+    arrivals."""
     from conftest import DEFAULT_CONFIG, SMALL_SLOTS
 
     from zmerge_jax.config import load_config
     from zmerge_jax.simulator import Simulator
     cfg = load_config(DEFAULT_CONFIG, [f"traffic.max_vehicles={SMALL_SLOTS}", "traffic.penetration_rate=0.0",
-                                       "traffic.mainline_flow=0", "traffic.ramp_flow=0", "driver.no_pass_right=lc2013"])
+                                       "traffic.mainline_flow=0", "traffic.ramp_flow=0", "driver.no_pass_right=follow"])
     sim, params = Simulator.from_config(cfg)
     return sim, params, jax.jit(sim.step)
 
 
-def test_no_overtaking_on_the_right_lc2013_never_slows_below_the_left_leader(small_lc2013):
-    sim, params, step = small_lc2013
+def test_no_overtaking_on_the_right_follow(small_follow):
+    sim, params, step = small_follow
+    state = sim.state_from_arrays(params, [60.0, 75.0], [30.0, 20.0], [1, 2])
+    new, _ = step(KEY, state, params)
+    allowed = params.replace(driver=params.driver.replace(overtake_right=jnp.float32(1.0)))
+    free, _ = step(KEY, state, allowed)
+    assert float(new.vehicles.v[0]) < 30.0 - 0.1      # brakes behind the slower left-lane car in the same step
+    assert float(free.vehicles.v[0]) >= 30.0          # with overtake_right it keeps its speed (or speeds up)
+
+
+def test_no_overtaking_on_the_right_lc2013_never_slows_below_the_left_leader(small, quiet_params):
+    sim, _, step = small
+    params = quiet_params
+    assert sim.no_pass_right == "lc2013"  # the default (configs/default.yaml)
     # 30 m/s on lane 1, a 20 m/s car 55 m ahead on lane 2 (it speeds up to its desired speed): following it would
     # need more than decel, so the advice is v - decel dt (from the second step on: advice is for the next step);
     # the vehicle stays behind it on its lane, never slower than the leader was a step before.
@@ -198,11 +201,11 @@ def test_no_overtaking_on_the_right_lc2013_never_slows_below_the_left_leader(sma
     assert max(impulse) > 0.0                                                       # the impulse to change left
 
 
-def test_no_pass_right_advice_forms(small_lc2013):
+def test_no_pass_right_advice_forms(small, quiet_params):
     from zmerge_jax.dynamics import idm, strategic
     from zmerge_jax.dynamics.lane_change import no_pass_right_advice
     from zmerge_jax.dynamics.neighbours import Neighbour
-    sim, params, _ = small_lc2013
+    sim, params = small[0], quiet_params
     d, dt = params.driver, float(params.sim.step_length)
     v0 = idm.desired_speed(d, params.road.speed_limit)
 

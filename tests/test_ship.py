@@ -75,3 +75,23 @@ def test_ship_command_line(run_dir, tmp_path, capsys):
     assert main(["ship", "--policies", str(policies), "--card-only"]) == 0
     assert main(["ship", str(tmp_path / "missing"), "--policies", str(policies)]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_a_policy_shipped_before_a_default_changed_retrains_in_its_own_world(run_dir, tmp_path):
+    """A shipped config.yaml without ``driver.no_pass_right`` (written before the key existed, trained under
+    ``follow``) retrains with ``--set driver.no_pass_right=follow``; one that has the key retrains as it is."""
+    import yaml
+
+    from zmerge_jax.apps.ship import LEGACY_DEFAULTS, write_readme
+    policies = tmp_path / "policies"
+    dest = ship(run_dir, "zmerge", policies, commit="abc")
+    full = yaml.safe_load((ROOT / "configs" / "default.yaml").read_text())
+    assert ("driver", "no_pass_right") in LEGACY_DEFAULTS and "no_pass_right" in full["driver"]
+    (dest / "config.yaml").write_text(yaml.safe_dump(full))
+    assert " --set " not in cards(policies)[0]["retrain_command"]
+    del full["driver"]["no_pass_right"]
+    (dest / "config.yaml").write_text(yaml.safe_dump(full))
+    (card,) = cards(policies)
+    assert card["retrain_command"] == (f"zmerge train --config {dest / 'config.yaml'} --set "
+                                       f"driver.no_pass_right=follow --out runs/zmerge")
+    assert card["retrain_command"] in write_readme(policies).read_text()

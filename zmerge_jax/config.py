@@ -126,7 +126,7 @@ class DriverConfig:
                                            "the acceptance time is this x (v0 / speed limit) x max(1, v) s (SUMO's 7)")
     overtake_right: bool = _f(False, doc="allow passing slower left-lane leaders on the right")
     congested_speed: float = _f(16.6667, 0.0, 100.0, doc="below this speed (60 km/h) passing on the right is allowed (SUMO), m/s")
-    no_pass_right: str = field(default="follow", metadata=dict(
+    no_pass_right: str = field(default="lc2013", metadata=dict(
         doc="form of the no-overtaking-on-the-right rule (static): follow (brake behind a slower left-lane leader "
             "at a safe gap, up to decel, in the speed planning) | lc2013 (SUMO's MSLCM_LC2013 form as next-step "
             "speed advice: never below that leader's speed unless the vehicle already wants to change left for "

@@ -42,7 +42,7 @@ class Simulator:
     depart_speed: str = "max"   # traffic.depart_speed: insertion at the highest safe speed or only at the desired one
     accel_slots: int = 0    # vehicles the acceleration lane holds at most (strategic.accel_lane_capacity; 0: all slots)
     cap_av_accel: bool = False  # agent.cap_idm_accel: the AVs' own car following takes types.av_accel (plan_speeds)
-    no_pass_right: str = "follow"  # driver.no_pass_right: follow (plan_speeds) | lc2013 (lane_change.no_pass_right_advice)
+    no_pass_right: str = "lc2013"  # driver.no_pass_right: follow (plan_speeds) | lc2013 (lane_change.no_pass_right_advice)
 
     @classmethod
     def from_config(cls, cfg: Config) -> tuple["Simulator", SimParams]:

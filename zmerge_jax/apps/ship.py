@@ -52,6 +52,12 @@ CARD_METRICS = (
 )
 
 
+# Settings whose default changed after policies were shipped: a run's config.yaml written before the key existed
+# was trained under the value given here, which retraining it must set (driver.no_pass_right: follow until
+# 2026-12-20, when SUMO's form lc2013 became the default; docs/sim2sim.md 6.8)
+LEGACY_DEFAULTS = {("driver", "no_pass_right"): "follow"}
+
+
 class ShipError(ValueError):
     """A run folder or score folder that cannot be shipped; the message says what is wrong."""
 
@@ -94,6 +100,27 @@ def _same_policy(path, run_dir: Path, pair: str | None) -> bool:
     if pair is None or not path.exists():
         return False
     return pair_of(policy_file(path) if path.is_dir() else path) == pair
+
+
+def legacy_overrides(config_yaml: Path) -> list[str]:
+    """``KEY=VALUE`` for each ``LEGACY_DEFAULTS`` key that ``config_yaml`` (a run's whole configuration) lacks."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(config_yaml).read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return []
+    return [f"{section}.{key}={value}" for (section, key), value in LEGACY_DEFAULTS.items()
+            if key not in (data.get(section) or {})]
+
+
+def retrain_command(dest: Path, name: str, command: str | None = None) -> str:
+    """The command that retrains the policy shipped in ``dest`` in the world it was trained in: ``command`` (a
+    card's, ``zmerge train --config C --out runs/NAME``; default: the one for ``dest``) with a ``--set`` for each
+    ``legacy_overrides`` of the folder's config.yaml that it lacks."""
+    command = command or f"zmerge train --config {dest / 'config.yaml'} --out runs/{name}"
+    sets = "".join(f" --set {o}" for o in legacy_overrides(dest / "config.yaml") if f"--set {o}" not in command)
+    return command.replace(" --out ", f"{sets} --out ", 1)
 
 
 def sumo_rows(run_dir: Path, folder: Path, method: str, pair: str | None) -> tuple[list[dict], str | None]:
@@ -180,7 +207,7 @@ def ship(run_dir: str | Path, name: str, policies: str | Path = "policies", sumo
         train_wall_s=summary.get("wall_s"), source=str(run_dir),
         commit=commit or _git_commit(Path.cwd()), commit_of="--commit" if commit else "HEAD when shipped",
         train_command=command or inferred,
-        retrain_command=f"zmerge train --config {dest / 'config.yaml'} --out runs/{name}",
+        retrain_command=retrain_command(dest, name),
         ship_command=(f"zmerge sumo-eval --checkpoint runs/{name} --seeds 3 --first-seed 5001 --duration 600 --out "
                       f"results/{name}-sumo && zmerge ship runs/{name} --name {name} --sumo results/{name}-sumo"),
         fast_eval={k: summary.get("final_eval", {}).get(k) for k, _, _ in CARD_METRICS},
@@ -191,10 +218,15 @@ def ship(run_dir: str | Path, name: str, policies: str | Path = "policies", sumo
 
 
 def cards(policies: str | Path = "policies") -> list[dict]:
-    """The card of every shipped policy under ``policies`` (folders holding ``card.json``), by name."""
+    """The card of every shipped policy under ``policies`` (folders holding ``card.json``), by name; the retrain
+    command is the folder's (``retrain_command``: a card written before a ``LEGACY_DEFAULTS`` change gains it)."""
     root = Path(policies)
-    return [_read_json(p / CARD_FILE) for p in sorted(root.iterdir()) if (p / CARD_FILE).is_file()] \
-        if root.is_dir() else []
+    out = []
+    for p in sorted(root.iterdir()) if root.is_dir() else []:
+        if (p / CARD_FILE).is_file():
+            card = _read_json(p / CARD_FILE)
+            out.append({**card, "retrain_command": retrain_command(p, card["name"], card.get("retrain_command"))})
+    return out
 
 
 def _cell(metrics: dict, key: str, fmt: str) -> str:

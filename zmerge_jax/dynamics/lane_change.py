@@ -143,7 +143,7 @@ def no_pass_right_advice(params: SimParams, veh: VehicleState, l_lead: Neighbour
 
 def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted_keys,
                  control: VehicleControl, model: str = "idm", accel_slots: int = 0,
-                 no_pass_right: str = "follow") -> LaneChangeResult:
+                 no_pass_right: str = "lc2013") -> LaneChangeResult:
     """Decide this step's lane changes on the post-movement state (``sorted_keys`` matches ``veh``).
 
     ``accel_slots`` (static): at least the number of vehicles the acceleration lane holds at once

@@ -15,6 +15,8 @@ Per cell and goal (``GOALS``, docs/sim2sim.md section 6):
   failure by the metric definitions, docs/metrics.md, so this is 100 - success less collision failures);
 - the merge positions (10 m bins over the acceleration lane) at a total-variation distance <= 0.2;
 - mean speed within max(1 m/s, one SUMO seed std), outflow within 5 %; queues reported beside the before run.
+Beside the goals it prints ``zmerge calibrate``'s loss over the cells (``calibration_loss``), for the model and
+for ``--before``: the grid as a held-out check of a calibration (``--surrogate``).
 """
 from __future__ import annotations
 
@@ -208,6 +210,18 @@ def compare(sumo: dict, fast: dict) -> list:
 GOAL_KEYS = ("ok_success", "ok_stop", "ok_tv", "ok_speed", "ok_outflow")
 
 
+def calibration_loss(sumo: dict, fast: dict, cfg: Config) -> float:
+    """``zmerge calibrate``'s loss (``calibration.loss``: ``calibrate.metrics`` / ``tolerances`` of ``cfg``)
+    over the grid's cells, each cell's SUMO target the mean over its seeds: the held-out check of a fit on the
+    grid (docs/sim2sim.md section 4)."""
+    from zmerge_jax.calibration import loss
+
+    c = cfg.calibrate
+    targets = {name: {m: float(np.nanmean([p[m] for p in s["per_seed"]])) for m in c.metrics}
+               for name, s in sumo.items()}
+    return loss(fast, targets, c.metrics, c.tolerances)
+
+
 def summary_line(rows: list) -> str:
     mean_gap = float(np.mean([abs(r["ramp_success_rate_pct"]["gap"]) for r in rows]))
     met = ", ".join(f"{k[3:]} {sum(r[k] for r in rows)}/{len(rows)}" for k in GOAL_KEYS)
@@ -335,15 +349,18 @@ def main(argv=None) -> int:
     before_fast = json.loads(Path(args.before).read_text()) if args.before else None
     before_rows = compare(sumo, before_fast) if before_fast else None
     split = regimes(sumo, fast)
-    (out / "grid.json").write_text(json.dumps(dict(seeds=seeds, envs=args.envs, fast_seed=args.fast_seed, rows=rows,
-                                                   before=before_rows, regimes=split), indent=2,
-                                              default=float))
     table = markdown(rows, before_rows)
     print(f"SUMO seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}), fast {args.envs} roads per cell (seed {args.fast_seed})")
     print(table)
+    cfg = load_config(args.config)
+    losses = dict(now=calibration_loss(sumo, fast, cfg),
+                  before=calibration_loss(sumo, before_fast, cfg) if before_fast else None)
     if before_rows:
-        print("before: " + summary_line(before_rows))
-    print("now:    " + summary_line(rows))
+        print("before: " + summary_line(before_rows) + f"; calibration loss {losses['before']:.3f}")
+    print("now:    " + summary_line(rows) + f"; calibration loss {losses['now']:.3f}")
+    (out / "grid.json").write_text(json.dumps(dict(seeds=seeds, envs=args.envs, fast_seed=args.fast_seed, rows=rows,
+                                                   before=before_rows, regimes=split, calibration_loss=losses),
+                                              indent=2, default=float))
     print(f"runs flowing (mean speed >= {FLOWING_SPEED:g} m/s):")
     print(regimes_markdown(split))
     if args.markdown:

@@ -29,3 +29,18 @@ def test_regimes_split_runs_at_the_flowing_speed():
     assert row["sumo"]["success_flowing"] == pytest.approx(95.0) and row["sumo"]["success_broken"] == pytest.approx(25.0)
     assert row["fast"]["flowing_share"] == pytest.approx(1 / 3)
     assert row["fast"]["merge_x_broken"] == pytest.approx(270.0)  # a road without merges is left out
+
+
+def test_calibration_loss_over_cells_is_calibrate_s_loss_against_the_seed_means():
+    from sumo_validate.merge_grid import calibration_loss
+    from tests.conftest import DEFAULT_CONFIG
+    from zmerge_jax.config import load_config
+
+    c = load_config(DEFAULT_CONFIG).calibrate
+    seeds = [{m: 1.0 + i for m in c.metrics} for i in range(3)]          # seed means 2.0 for every metric
+    sumo = {"a": dict(per_seed=seeds), "b": dict(per_seed=seeds)}
+    exact = {"a": {m: 2.0 for m in c.metrics}, "b": {m: 2.0 for m in c.metrics}}
+    cfg = load_config(DEFAULT_CONFIG)
+    assert calibration_loss(sumo, exact, cfg) == 0.0
+    off = {"a": dict(exact["a"], **{c.metrics[0]: 2.0 + 2 * c.tolerances[0]}), "b": exact["b"]}
+    assert calibration_loss(sumo, off, cfg) == pytest.approx(4.0 / (2 * len(c.metrics)))  # one term of 2 tolerances

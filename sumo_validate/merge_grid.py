@@ -329,11 +329,11 @@ def main(argv=None) -> int:
         parser.error("--mainline and --ramp factors must be > 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(args.config)
     fast = json.loads(Path(args.fast).read_text()) if args.fast else None
     if fast is None and not args.sumo_only:
         from zmerge_jax.calibration import calibrated_config
 
-        cfg = load_config(args.config)
         fast = fast_grid(calibrated_config(args.surrogate, cfg) if args.surrogate else cfg, args.envs, args.fast_seed, grid)
         (out / "fast.json").write_text(json.dumps(fast, indent=2, default=float))
     if args.fast_only:
@@ -352,7 +352,6 @@ def main(argv=None) -> int:
     table = markdown(rows, before_rows)
     print(f"SUMO seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}), fast {args.envs} roads per cell (seed {args.fast_seed})")
     print(table)
-    cfg = load_config(args.config)
     losses = dict(now=calibration_loss(sumo, fast, cfg),
                   before=calibration_loss(sumo, before_fast, cfg) if before_fast else None)
     if before_rows:

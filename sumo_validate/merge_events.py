@@ -49,6 +49,8 @@ QUANTILES = (10, 50, 90)
 PHASE_EDGES = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)           # the merger's phase in its gap, near the follower .. leader
 AMPLE_GAP = 55.0                                      # m, the phase table's gaps (GAP_EDGES' upper bins)
 REUSE_DROP = 1.0                                     # m
+STUCK_QUEUE = 4          # vehicles queued on the acceleration lane ...
+FAST_LANE1 = 15.0        # m/s ... beside a lane 1 this fast over the merging zone: the stuck state (queue_record)
 
 
 @dataclass(frozen=True)
@@ -57,10 +59,15 @@ class Geometry:
     length: float        # m, vehicle length (every type's)
     stop_speed: float    # m/s
     step_length: float   # s
+    accel_lane_end: float  # m, the dead end
+    ramp_start: float    # m, where the on-ramp's queue zone starts (zmerge_jax.metrics.queue_lengths)
+    queue_speed: float   # m/s, below it a vehicle is queued
 
     @classmethod
     def from_config(cls, cfg: Config) -> "Geometry":
-        return cls(cfg.road.merge_start, cfg.driver.length, cfg.metrics.stop_speed, cfg.sim.step_length)
+        r = cfg.road
+        return cls(r.merge_start, cfg.driver.length, cfg.metrics.stop_speed, cfg.sim.step_length, r.accel_lane_end,
+                   r.ramp_start, cfg.metrics.queue_speed)
 
 
 def vehicle_spans(active: np.ndarray, x: np.ndarray) -> list:
@@ -97,12 +104,25 @@ def lane1_gap(x: np.ndarray, v: np.ndarray, lane: np.ndarray, active: np.ndarray
     return x_l - length - x_f, fv, (x_m - x_f) / max(x_l - x_f, 1e-9)
 
 
+def back_gap(x: np.ndarray, v: np.ndarray, lane: np.ndarray, active: np.ndarray, slot: int, length: float):
+    """``(gap, follower speed)`` behind vehicle ``slot`` on lane 1 at one step: from the nearest lane-1 follower's
+    front bumper to the vehicle's rear, m (inf and nan without a follower)."""
+    behind = active & (lane == 1) & (x < x[slot])
+    behind[slot] = False
+    if not behind.any():
+        return math.inf, math.nan
+    i = int(np.flatnonzero(behind)[np.argmax(x[behind])])
+    return float(x[slot]) - length - float(x[i]), float(v[i])
+
+
 def merger_records(traj, geo: Geometry) -> dict:
     """Per ramp vehicle that reached the merging point: arrays ``t_mp`` (s), ``v_mp`` (its own speed there,
     m/s), ``gap`` (m), ``follower_v`` (m/s), ``phase`` (``lane1_gap``), ``stopped`` (bool), ``t_stop`` (s, nan),
-    ``x_stop`` (m, nan), ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m, nan). ``traj``: one run's
-    (T, N) arrays. The merging point is the first record at x >= merge_start (on lane 1 already where the
-    vehicle crossed it and merged in one step)."""
+    ``x_stop`` (m, nan), ``merged`` (bool), ``t_merge`` (s, nan), ``x_merge`` (m, nan), and at its first step on
+    lane 1 ``merge_back_gap`` (m, to the lane-1 follower, ``back_gap``) and ``merge_follower_v`` (m/s), with
+    ``v_before_merge`` (its own speed the step before; nan where not merged). ``traj``: one run's (T, N) arrays.
+    The merging point is the first record at x >= merge_start (on lane 1 already where the vehicle crossed it
+    and merged in one step)."""
     x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
     active = active.astype(bool)
     dt = geo.step_length
@@ -120,26 +140,50 @@ def merger_records(traj, geo: Geometry) -> dict:
         m = int(on1[0]) if on1.size else None
         before = slice(0, m) if m is not None else slice(None)
         stop = np.flatnonzero((ln[before] == 0) & (xs[before] >= geo.merge_start) & (vs[before] < geo.stop_speed))
+        bg, bv = back_gap(x[t0 + m], v[t0 + m], lane[t0 + m], active[t0 + m], slot, geo.length) if m is not None \
+            else (math.nan, math.nan)
         rows.append((
             (k + 1) * dt, float(v[k, slot]), gap, fv, phase, stop.size > 0,
             (t0 + int(stop[0]) + 1) * dt if stop.size else math.nan, float(xs[stop[0]]) if stop.size else math.nan,
             m is not None, (t0 + m + 1) * dt if m is not None else math.nan,
-            float(xs[m]) if m is not None else math.nan))
+            float(xs[m]) if m is not None else math.nan, bg, bv, float(vs[m - 1]) if m else math.nan))
     names = ("t_mp", "v_mp", "gap", "follower_v", "phase", "stopped", "t_stop", "x_stop", "merged", "t_merge",
-             "x_merge")
+             "x_merge", "merge_back_gap", "merge_follower_v", "v_before_merge")
     cols = list(zip(*rows)) if rows else [()] * len(names)
     out = {n: np.asarray(c, np.float64) for n, c in zip(names, cols)}
     out["stopped"], out["merged"] = out["stopped"].astype(bool), out["merged"].astype(bool)
     return out
 
 
+def queue_record(traj, geo: Geometry) -> dict:
+    """One run's queues as ``zmerge_jax.metrics.queue_lengths`` counts them (vehicles below ``queue_speed`` on the
+    acceleration lane and on the on-ramp's last stretch, mean over the steps), and the *stuck* state: the seconds
+    with at least ``STUCK_QUEUE`` vehicles queued on the acceleration lane while lane 1 over the merging zone
+    runs at ``FAST_LANE1`` m/s or more on average, and the merges from the acceleration lane in those seconds."""
+    x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
+    active = active.astype(bool)
+    slow0 = active & (lane == 0) & (v < geo.queue_speed)
+    accel = (slow0 & (x >= geo.merge_start) & (x <= geo.accel_lane_end)).sum(1)
+    ramp = (slow0 & (x >= geo.ramp_start) & (x < geo.merge_start)).sum(1)
+    zone1 = active & (lane == 1) & (x >= geo.merge_start) & (x <= geo.accel_lane_end)
+    n1 = zone1.sum(1)
+    v1 = np.where(zone1, v, 0.0).sum(1) / np.maximum(n1, 1)
+    stuck = (accel >= STUCK_QUEUE) & (n1 > 0) & (v1 >= FAST_LANE1)
+    merges = np.zeros(len(x), int)
+    merges[1:] = (active[:-1] & active[1:] & (lane[:-1] == 0) & (lane[1:] == 1)).sum(1)
+    return dict(accel=float(accel.mean()), ramp=float(ramp.mean()), stuck_s=float(stuck.sum() * geo.step_length),
+                stuck_merges=int(merges[stuck].sum()))
+
+
 def run_record(traj, geo: Geometry) -> dict:
-    """One run: its mergers (``merger_records``), its mean speed over the vehicle-steps and its first stop."""
+    """One run: its mergers (``merger_records``), its mean speed over the vehicle-steps, its first stop and its
+    queues (``queue_record``)."""
     rec = merger_records(traj, geo)
     active = np.asarray(traj.active, bool)
     speed = float(np.asarray(traj.v)[active].mean()) if active.any() else math.nan
     stops = rec["t_stop"][rec["stopped"]]
-    return dict(mergers=rec, mean_speed=speed, first_stop=float(stops.min()) if stops.size else math.nan)
+    return dict(mergers=rec, mean_speed=speed, first_stop=float(stops.min()) if stops.size else math.nan,
+                queues=queue_record(traj, geo))
 
 
 def first_stopper(run: dict) -> dict | None:
@@ -158,8 +202,36 @@ def flow_phase(run: dict) -> dict:
     return {k: v[keep] for k, v in rec.items()}
 
 
-def cell_stats(runs: list) -> dict:
-    """A cell's runs summarised: regimes, first stops, and the flow phase's mergers by lane-1 gap."""
+def standing_stats(runs: list, duration: float) -> dict:
+    """Every run's mergers that stop on the acceleration lane (not only the flow phase's): how many, how long
+    they stand (first stop to merge; those still there at ``duration`` s counted apart), and how they get in: their
+    speed the step before, the gap to the lane-1 follower and its speed right after."""
+    def pooled(key):
+        return np.concatenate([r["mergers"][key] for r in runs]) if runs else np.zeros(0)
+
+    stopped, merged = pooled("stopped").astype(bool), pooled("merged").astype(bool)
+    t_stop, t_merge = pooled("t_stop"), pooled("t_merge")
+    got_in = stopped & merged
+    wait = t_merge[got_in] - t_stop[got_in]
+    held = np.where(merged, t_merge, duration)[stopped] - t_stop[stopped]
+    queues = [r["queues"] for r in runs]
+    accel = np.array([q["accel"] for q in queues])
+    return dict(queue_accel_mean=float(accel.mean()) if runs else math.nan, queue_accel_q=_quantiles(accel),
+                queue_ramp_mean=float(np.mean([q["ramp"] for q in queues])) if runs else math.nan,
+                stuck_runs=int(sum(q["stuck_s"] > 0 for q in queues)),
+                stuck_s_per_run=float(np.mean([q["stuck_s"] for q in queues])) if runs else math.nan,
+                stuck_merges=int(sum(q["stuck_merges"] for q in queues)),
+                stoppers=int(stopped.sum()), merged=int(got_in.sum()), still_there=int((stopped & ~merged).sum()),
+                wait_q=_quantiles(wait), wait_mean=float(wait.mean()) if wait.size else math.nan,
+                standing_s_per_run=float(held.sum() / len(runs)) if runs else math.nan,
+                v_before_q=_quantiles(pooled("v_before_merge")[got_in]),
+                back_gap_median=_median(pooled("merge_back_gap")[got_in & np.isfinite(pooled("merge_back_gap"))]),
+                follower_v_median=_median(pooled("merge_follower_v")[got_in & np.isfinite(pooled("merge_follower_v"))]))
+
+
+def cell_stats(runs: list, duration: float = None) -> dict:
+    """A cell's runs summarised: regimes, first stops, the flow phase's mergers by lane-1 gap, and every stopping
+    merger's time standing (``standing_stats``; ``duration``: the runs' length, s, default merge_grid's)."""
     first = np.array([r["first_stop"] for r in runs])
     speed = np.array([r["mean_speed"] for r in runs])
     flow = [flow_phase(r) for r in runs]
@@ -179,6 +251,7 @@ def cell_stats(runs: list) -> dict:
     f_gap = np.array([f["gap"] for f in firsts])
     f_fin = f_gap[np.isfinite(f_gap)]
     return dict(
+        standing=standing_stats(runs, mg.DURATION if duration is None else duration),
         runs=len(runs), flowing=int((speed >= mg.FLOWING_SPEED).sum()), no_stop=int(np.isnan(first).sum()),
         first_stop_q=_quantiles(with_stop),
         flow_mergers=int(gap.size), flow_minutes=float(sum(
@@ -254,6 +327,30 @@ def markdown(stats: dict) -> str:
                               f"{sides[side]['per_bin'][b]['v_mp_not_stopped']:.1f}" for side in ("sumo", "fast"))
                 for b in range(len(GAP_EDGES) - 1)]
         lines.append(f"| {cell} | " + " | ".join(cols) + " |")
+    lines += ["", "Every merger that stops on the acceleration lane (the whole run, not only the flow phase): per run, "
+              "how many and the seconds they stand in all (still standing at the end counted to the end); of those "
+              "that get in, the wait from the first stop, their speed the step before and the lane-1 follower right "
+              "after:", "",
+              "| cell | side | stoppers per run | still there at the end | standing s per run | wait p10 / p50 / p90 "
+              "(mean), s | speed before p10 / p50 / p90, m/s | back gap p50, m | follower speed p50, m/s |",
+              "|---|---|---:|---:|---:|---|---|---:|---:|"]
+    for cell, sides in stats.items():
+        for side in ("sumo", "fast"):
+            w, n = sides[side]["standing"], sides[side]["runs"]
+            lines.append(f"| {cell} | {side} | {w['stoppers'] / n:.1f} | {w['still_there']} | "
+                         f"{w['standing_s_per_run']:.0f} | {q(w['wait_q'], '{:.1f}')} ({w['wait_mean']:.1f}) | "
+                         f"{q(w['v_before_q'], '{:.2f}')} | {w['back_gap_median']:.1f} | {w['follower_v_median']:.1f} |")
+    lines += ["", f"Queues (vehicles below the queue speed, mean over the run; as merge_grid) and the stuck state: at "
+              f"least {STUCK_QUEUE} queued on the acceleration lane while lane 1 over the merging zone runs at "
+              f"{FAST_LANE1:g} m/s or more:", "",
+              "| cell | side | queue accel. lane (runs p10 / p50 / p90) | queue ramp | runs ever stuck | stuck s per run | "
+              "merges while stuck |", "|---|---|---|---:|---:|---:|---:|"]
+    for cell, sides in stats.items():
+        for side in ("sumo", "fast"):
+            w = sides[side]["standing"]
+            lines.append(f"| {cell} | {side} | {w['queue_accel_mean']:.2f} ({q(w['queue_accel_q'], '{:.2f}')}) | "
+                         f"{w['queue_ramp_mean']:.2f} | {w['stuck_runs']} of {sides[side]['runs']} | "
+                         f"{w['stuck_s_per_run']:.1f} | {w['stuck_merges']} |")
     plabels = [f"{PHASE_EDGES[b]:.2f}-{PHASE_EDGES[b + 1]:.2f}" for b in range(len(PHASE_EDGES) - 1)]
     lines += ["", f"Flow-phase mergers meeting a lane-1 gap of {AMPLE_GAP:g} m or more (both neighbours present) by "
               "their phase in it (0: at the follower, 1: at the leader): share of them, % / of those that stop, % "

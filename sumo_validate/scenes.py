@@ -1,6 +1,6 @@
 """Merge scenes: one ramp vehicle and a scripted lane-1 stream, the same in zmerge_jax and in SUMO.
 
-    python -m sumo_validate.parity scenes [--json] [--only NAME ...] [--sweep] [--markdown F [--before JSON]]
+    python -m sumo_validate.parity scenes [--json] [--only NAME ...] [--sweep | --queue] [--markdown F [--before JSON]]
 
 Each scene is deterministic (no random arrivals, every vehicle placed by hand) and plays on the config's
 road with one mainline lane (``road.mainline_lanes=1``) shifted ``SHIFT`` m downstream and a longer exit
@@ -16,14 +16,18 @@ matter to either model). Both simulators get the same initial state and the same
   standing at ``standing_x`` m into the acceleration lane from the first step (``merger_speed == 0``).
   The stream is placed so that, when the merger is released, ``ahead`` stream vehicles would be ahead of it
   and the next one ``phase`` x (gap + length) behind it (projected at speed ``u``).
+- the **queue** (``queue`` > 0, a standing merger only): that many more vehicles standing on the acceleration
+  lane behind the merger, bumper to bumper at ``driver.min_gap``, driven by the model from the first step: a
+  queue at the dead end as HV traffic at ramp 1x builds one (docs/sim2sim.md 6.9).
 
-Per scene and simulator (``outcome``): whether the merger merges, into which gap (the number of stream
-vehicles ahead of it when it enters lane 1; 0 = in front of the whole stream), at what x (m after the
-merging point), whether and where it first stops on the acceleration lane (v < ``metrics.stop_speed``),
-and the new follower's (the stream vehicle right behind it) strongest deceleration and lowest speed from
-the merger's release until 5 s after its merge. Two scenes agree (``compare``) when both merge or neither
-does, into the same gap, with the same stop-or-not, and (where both merge) at merge positions within
-``MERGE_X_TOLERANCE`` m.
+Per scene and simulator (``outcome``): whether the merger merges, into which gap (the number of vehicles
+ahead of it in lane 1 when it enters: the stream's, 0 = in front of the whole stream, and with a queue also
+those of the queue that got in first), at what x (m after the merging point), whether and where it first
+stops on the acceleration lane (v < ``metrics.stop_speed``), how many of the queue (the merger included)
+reach lane 1 and when the last of them does, and the new follower's (the stream vehicle right behind it; not
+measured with a queue) strongest deceleration and lowest speed from the merger's release until 5 s after its
+merge. Two scenes agree (``compare``) when both merge or neither does, into the same gap, with the same
+stop-or-not and as many of the queue in lane 1, and (where both merge) at merge positions within ``MERGE_X_TOLERANCE`` m.
 """
 from __future__ import annotations
 
@@ -64,12 +68,19 @@ class Scene:
     ahead: int = 2             # stream vehicles ahead of the merger at release
     count: int = 12            # stream vehicles
     standing_x: float = 95.0   # m after the merging point, for a standing merger
+    queue: int = 0             # vehicles standing behind a standing merger
 
     def __post_init__(self):
         if not 0.0 <= self.phase < 1.0:
             raise ValueError(f"scene {self.name}: phase = {self.phase}; allowed: [0, 1)")
         if not 1 <= self.count < MAX_SLOTS:
             raise ValueError(f"scene {self.name}: count = {self.count}; allowed: 1 to {MAX_SLOTS - 1}")
+        if not 0 <= self.queue < MAX_SLOTS - self.count:
+            raise ValueError(f"scene {self.name}: queue = {self.queue}; allowed: 0 to {MAX_SLOTS - 1 - self.count} "
+                             f"(MAX_SLOTS - 1 - count)")
+        if self.queue and self.merger_speed != 0:
+            raise ValueError(f"scene {self.name}: a queue (queue = {self.queue}) needs a standing merger "
+                             f"(merger_speed = 0)")
         if not 0 <= self.ahead < self.count:
             raise ValueError(f"scene {self.name}: ahead = {self.ahead}; allowed: 0 to count - 1")
         if not (self.stream_speed > 0 and self.gap > 0 and self.merger_speed >= 0):
@@ -106,6 +117,12 @@ SWEEP = tuple(
        for u in (25, 28, 30) for g in (55, 65, 75) for p in (0.3, 0.6) if (u, g) != (25, 55)])
 
 
+# A development family (``--queue``; docs/sim2sim.md 6.9): a queue of six standing at the dead end beside
+# streams from 5 to 24 m/s, nine stream vehicles each (the slots the scenes have).
+QUEUE = tuple(Scene(f"queue-u{u:g}-g{g:g}", float(u), float(g), 0.0, ahead=1, count=9, standing_x=99.9, queue=5)
+              for u, g in ((24, 55), (24, 40), (15, 40), (10, 30), (5, 15)))
+
+
 def scene_config(cfg: Config) -> Config:
     """The config's road with one mainline lane, moved ``SHIFT`` m downstream; no demand; PR 0."""
     r = cfg.road
@@ -118,7 +135,8 @@ def scene_setup(scene: Scene, cfg: Config):
     """Initial state and script of a scene on ``scene_config(cfg)``.
 
     Returns ``(x0 (K,), v0 (K,), lane0 (K,), speed (T, K), mask (T, K))``; vehicle 0 is the merger, 1..count
-    the stream (head first); ``speed[t]``/``mask[t]`` script step t (mask False: the model drives).
+    the stream (head first), then the queue behind the merger; ``speed[t]``/``mask[t]`` script step t (mask
+    False: the model drives).
     """
     dt = cfg.sim.step_length
     steps = int(round(SCENE_DURATION / dt))
@@ -143,6 +161,11 @@ def scene_setup(scene: Scene, cfg: Config):
     merger_release = int(round(release_t / dt))
     t = np.arange(steps)[:, None]
     mask = np.concatenate([t < merger_release, t < release_step[None, :]], axis=1)
+    if scene.queue:
+        xq = xm0 - (length + cfg.driver.min_gap) * np.arange(1, scene.queue + 1)
+        x0, v0 = np.concatenate([x0, xq]), np.concatenate([v0, np.zeros(scene.queue)])
+        lane0 = np.concatenate([lane0, np.zeros(scene.queue, np.int64)])
+        mask = np.concatenate([mask, np.zeros((steps, scene.queue), bool)], axis=1)
     speed = np.where(mask, v0[None, :], 0.0)
     if xs0.max() >= r.length:
         raise ValueError(f"scene {scene.name}: the stream's head starts past the exit; lower `ahead`")
@@ -166,7 +189,7 @@ def run_zmerge(scenes, cfg: Config):
     states, speeds, masks = [], [], []
     for x0, v0, lane0, speed, mask in setups:
         kk = x0.shape[0]
-        states.append(sim.state_from_arrays(params, x0, v0, lane0, from_ramp=np.arange(kk) == 0))
+        states.append(sim.state_from_arrays(params, x0, v0, lane0, from_ramp=lane0 == 0))
         speeds.append(np.pad(speed, ((0, 0), (0, n - kk))))
         masks.append(np.pad(mask, ((0, 0), (0, n - kk))))
     state = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
@@ -265,15 +288,21 @@ def outcome(scene: Scene, cfg: Config, x, v, lane, active) -> dict:
     stops[:release] = False
     stopped = bool(stops[:t_m + 1].any()) if merged else bool(stops.any())
     t_s = int(np.argmax(stops)) if stopped else None
+    queue = [0] + list(range(1 + scene.count, 1 + scene.count + scene.queue))
+    entries = [np.flatnonzero(active[:, j] & (lane[:, j] >= 1)) for j in queue]
     result = dict(merged=merged, gap=None, merge_x=None, merge_t=None, stopped=stopped,
+                  queue_in=sum(e.size > 0 for e in entries),
+                  queue_last_t=round(max(e[0] for e in entries if e.size) * dt, 1) if any(e.size for e in entries)
+                  else None,
                   stop_x=float(x[t_s, 0] - r.merge_start) if stopped else None,
                   follower_min_accel=None, follower_min_speed=None)
     if merged:
-        # stream vehicles ahead of the merger when it enters lane 1 (gone ones have exited ahead)
+        # vehicles ahead of the merger when it enters lane 1 (gone ones have exited ahead): the stream's, and with a
+        # queue also those of the queue that got in before it
         ahead = (~active[t_m, 1:]) | (x[t_m, 1:] > x[t_m, 0])
         gap = int(ahead.sum())
         result.update(gap=gap, merge_x=float(x[t_m, 0] - r.merge_start), merge_t=round(t_m * dt, 1))
-        if gap < x.shape[1] - 1:
+        if gap < x.shape[1] - 1 and not scene.queue:  # the new follower is a stream vehicle (queue: not measured)
             f = 1 + gap
             end = min(steps, t_m + int(round(FOLLOWER_WINDOW / dt)) + 1)
             vf = v[release:end, f][active[release:end, f]]
@@ -283,8 +312,9 @@ def outcome(scene: Scene, cfg: Config, x, v, lane, active) -> dict:
 
 
 def compare(a: dict, b: dict) -> dict:
-    """Do two outcomes agree (same merge-or-not, gap, stop-or-not; merge x within tolerance)?"""
-    same_gap = a["merged"] == b["merged"] and a["gap"] == b["gap"]
+    """Do two outcomes agree (same merge-or-not, gap, stop-or-not, as many of the queue in lane 1; merge x within
+    tolerance)? Without a queue the queue count is the merge-or-not."""
+    same_gap = a["merged"] == b["merged"] and a["gap"] == b["gap"] and a["queue_in"] == b["queue_in"]
     same_stop = a["stopped"] == b["stopped"]
     dx = abs(a["merge_x"] - b["merge_x"]) if a["merged"] and b["merged"] else None
     return dict(same_gap=same_gap, same_stop=same_stop, merge_dx=dx,
@@ -316,6 +346,8 @@ def _fmt(o: dict) -> str:
     text += f"; stop {o['stop_x']:5.1f} m" if o["stopped"] else "; no stop   "
     if o["follower_min_accel"] is not None:
         text += f"; foll {o['follower_min_accel']:5.2f} m/s2 {o['follower_min_speed']:4.1f} m/s"
+    if o.get("queue_in") is not None and (o["queue_in"] > 1 or o.get("queue_last_t") != o.get("merge_t")):
+        text += f"; queue {o['queue_in']} in, last {o['queue_last_t']} s"
     return text
 
 
@@ -360,10 +392,13 @@ def main(argv=None) -> int:
     parser.add_argument("--markdown", default=None, help="also write the table here")
     parser.add_argument("--before", default=None, help="a --json output of another model, shown beside")
     parser.add_argument("--only", nargs="*", default=None, help="scene names (default: all)")
-    parser.add_argument("--sweep", action="store_true", help="the development family SWEEP instead of the 14 scenes")
+    family = parser.add_mutually_exclusive_group()
+    family.add_argument("--sweep", action="store_true", help="the development family SWEEP instead of the 14 scenes")
+    family.add_argument("--queue", action="store_true", help="the development family QUEUE (a queue at the dead end)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="key=value config override")
     args = parser.parse_args(argv)
-    result = run(args.config, tuple(args.overrides), args.only, family=SWEEP if args.sweep else SCENES)
+    result = run(args.config, tuple(args.overrides), args.only,
+                 family=SWEEP if args.sweep else QUEUE if args.queue else SCENES)
     print(json.dumps(result, indent=2, default=float) if args.json else report(result))
     if args.markdown:
         before = json.loads(Path(args.before).read_text()) if args.before else None

@@ -19,6 +19,29 @@ def run(small, params, state, steps, control=None):
     return state, history
 
 
+@pytest.mark.parametrize("v_lane1, yields", [(0.3, True), (1.0, False), (4.0, False)])
+def test_slow_down_for_blocked_only_below_decel_times_the_step(small, quiet_params, v_lane1, yields):
+    # LC2013 compares the lane-1 vehicle's speed with ACCEL2SPEED(decel) = decel x step length (0.45 m/s here),
+    # not with decel in m/s: only an (almost) standing lane-1 vehicle follows a blocked merger ahead of it.
+    from zmerge_jax.dynamics import idm, strategic
+    from zmerge_jax.dynamics.neighbours import lane_neighbours
+
+    sim, _, _ = small
+    d, road = quiet_params.driver, quiet_params.road
+    assert float(d.decel) * float(quiet_params.sim.step_length) == pytest.approx(0.45)
+    state = sim.state_from_arrays(quiet_params, [299.0, 280.0], [0.0, v_lane1], [0, 1])
+    veh = state.vehicles
+    r_lead = lane_neighbours(sim.layout, state.sorted_keys, (1, -1))[4]
+    n = sim.num_slots
+    v0 = idm.desired_speed(d, road.speed_limit)
+    slots = jnp.arange(n, dtype=jnp.int32)
+    blocked = slots == 0
+    _, value = strategic.slow_down_for_blocked(quiet_params, veh, slots, jnp.ones((n,), bool), blocked, r_lead, v0,
+                                               idm.free_term(d, veh.v, v0))
+    assert bool(jnp.isfinite(value[1])) == yields
+    assert not bool(jnp.isfinite(value[0]))   # the merger itself is on lane 0
+
+
 def test_ramp_vehicle_merges_into_a_safe_gap(small, quiet_params):
     sim, _, _ = small
     # Lane-1 leader 40 m ahead and follower 30 m behind, all at 20 m/s: both gaps exceed the secure gap (20 m).

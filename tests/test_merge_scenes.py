@@ -58,6 +58,32 @@ def test_an_ample_gap_can_end_at_the_dead_end_in_both_simulators(tmp_path):
         assert r["agree"], scenes.report(res)
 
 
+def test_a_queue_at_the_dead_end_waits_for_a_fast_stream_and_then_discharges(tmp_path):
+    """The queue family (docs/sim2sim.md 6.9): six vehicles standing at the dead end beside a 24 m/s stream with
+    55 m gaps. In both simulators no stream vehicle brakes for them, and all six get into lane 1 only once the
+    stream has passed. (The order in which the queue then gets in differs, 6.9: not asserted here.)"""
+    res = scenes.run(DEFAULT_CONFIG, names=["queue-u24-g55"], settings=SumoSettings(cache_dir=str(tmp_path)),
+                     family=scenes.QUEUE)
+    (r,) = res["scenes"]
+    cfg = scenes.scene_config(load_config(DEFAULT_CONFIG))
+    x, v, lane, active = scenes.run_zmerge([s for s in scenes.QUEUE if s.name == "queue-u24-g55"], cfg)["queue-u24-g55"]
+    stream = slice(1, 10)
+    passed = float(np.argmax((x[:, stream] > cfg.road.accel_lane_end).all(axis=1)) * cfg.sim.step_length)
+    for side in ("sumo", "zmerge"):
+        o = r[side]
+        assert o["queue_in"] == 6 and o["merged"] and o["stopped"], scenes.report(res)
+        assert o["gap"] >= 9, scenes.report(res)          # the whole stream ahead of the front vehicle
+    assert v[:, stream][active[:, stream]].min() >= 24.0 - 1e-3   # nobody in the stream braked
+    assert r["zmerge"]["merge_t"] > passed and r["sumo"]["merge_t"] > passed
+
+
+def test_queue_scene_validation():
+    with pytest.raises(ValueError, match="queue"):
+        scenes.Scene("bad", 10.0, 20.0, 5.0, queue=2)    # a queue needs a standing merger
+    with pytest.raises(ValueError, match="queue"):
+        scenes.Scene("bad", 10.0, 20.0, 0.0, count=12, queue=5)
+
+
 def test_scenes_vmapped_equal_one_at_a_time():
     cfg = scenes.scene_config(load_config(DEFAULT_CONFIG))
     pick = [s for s in scenes.SCENES if s.name in ("standing-jam", "mid-tight")]

@@ -26,9 +26,10 @@ its leader and follower in lane 1.
 - **Patch speed**: every vehicle takes the lowest advice within ``[max(0, v - decel dt), vMax]`` (vMax:
   its car-following speed), blended ``lc_cooperative_speed x advice + (1 - lc_cooperative_speed) x vMax``;
   advice outside that range is ignored (so a follower never brakes harder than ``decel`` for a merger).
-- **slowDownForBlocked**: a lane-1 vehicle on the merging zone slower than ``decel`` (m/s, as SUMO compares)
-  follows the blocked merger just ahead of it on the acceleration lane (and the most downstream one) as if
-  it were in its own lane: slow queues let standing mergers in.
+- **slowDownForBlocked**: a lane-1 vehicle on the merging zone slower than ``decel x dt`` (SUMO's
+  ``ACCEL2SPEED(decel)``: 0.45 m/s at 0.1 s steps, i.e. all but standing) follows the blocked merger just
+  ahead of it on the acceleration lane (and the most downstream one) as if it were in its own lane: slow
+  queues let standing mergers in.
 - A lane-1 vehicle that is asked as a blocking follower changes left to make room where it can
   (cooperative change; ``lane_change.py``), unless that is more inconvenient than ``lc_cooperative``.
 
@@ -248,7 +249,7 @@ def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, bloc
                           free) -> tuple:
     """LC2013 ``slowDownForBlocked``: a slow lane-1 vehicle on the merging zone follows the blocked merger
     just ahead of it on the acceleration lane, and the most downstream blocked one, as if they were in its
-    lane (``POSITION_EPS`` closer), while it is slower than ``decel`` (in m/s, as SUMO compares them).
+    lane (``POSITION_EPS`` closer), while it is slower than ``ACCEL2SPEED(decel)`` = ``decel x dt`` m/s.
 
     ``q`` (K,): the slots that may be such a vehicle where ``q_valid`` (every lane-1 vehicle from the merging
     point to the dead end must be among them: ``lane_from``); ``blocked`` (N,): mergers that want to change
@@ -258,7 +259,7 @@ def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, bloc
     dt = params.sim.step_length
     n = veh.x.shape[-1]
     x, v, min_gap, free = take(veh.x, q), take(veh.v, q), take(veh.min_gap, q), take(free, q)
-    slow = q_valid & take(veh.active, q) & (take(veh.lane, q) == 1) & (x > road.merge_start) & (v < d.decel)
+    slow = q_valid & take(veh.active, q) & (take(veh.lane, q) == 1) & (x > road.merge_start) & (v < d.decel * dt)
     first = jnp.argmax(jnp.where(blocked, veh.x, -jnp.inf))
     rl, rl_exists = jnp.maximum(take(right_lead.slot, q), 0), take(right_lead.exists, q)
     candidates = ((take(blocked, rl) & rl_exists, rl), (jnp.any(blocked) & (veh.x[first] > x), jnp.broadcast_to(first, q.shape)))

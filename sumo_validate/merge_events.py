@@ -298,23 +298,34 @@ def markdown(stats: dict) -> str:
              "(per min) | lane-1 gap at MP p10 / p50 / p90, m | follower speed p50, m/s | merger speed at MP p10 / p50 / "
              "p90, m/s | stop x p50, m |",
              "|---|---|---:|---:|---:|---|---:|---|---:|---|---:|"]
-    for cell, sides in stats.items():
-        for side in ("sumo", "fast"):
-            s = sides[side]
-            rate = s["flow_mergers"] / s["flow_minutes"] if s["flow_minutes"] > 0 else math.nan
-            lines.append(f"| {cell} | {side} | {s['runs']} | {s['flowing']} | {s['no_stop']} | {q(s['first_stop_q'])} | "
-                         f"{s['flow_mergers']} ({rate:.1f}) | {q(s['gap_q'], '{:.1f}')} | {s['follower_v_median']:.1f} | "
-                         f"{q(s['v_mp_q'], '{:.1f}')} | {s['x_stop_median']:.0f} |")
+    def regime_row(s):
+        rate = s["flow_mergers"] / s["flow_minutes"] if s["flow_minutes"] > 0 else math.nan
+        return (f"{s['runs']} | {s['flowing']} | {s['no_stop']} | {q(s['first_stop_q'])} | {s['flow_mergers']} "
+                f"({rate:.1f}) | {q(s['gap_q'], '{:.1f}')} | {s['follower_v_median']:.1f} | {q(s['v_mp_q'], '{:.1f}')} | "
+                f"{s['x_stop_median']:.0f}")
+
+    def first_stopper_row(s):
+        f = s["first_stopper"]
+        return (f"{f['runs']} | {q(f['gap_q'], '{:.1f}')} | {f['gap_ample']} | {f['v_mp_median']:.1f} | "
+                f"{f['follower_v_median']:.1f} | {f['to_stop_median']:.1f} | {f['x_stop_median']:.0f}")
+
+    def standing_row(s):
+        w = s["standing"]
+        return (f"{w['stoppers'] / s['runs']:.1f} | {w['still_there']} | {w['standing_s_per_run']:.0f} | "
+                f"{q(w['wait_q'], '{:.1f}')} ({w['wait_mean']:.1f}) | {q(w['v_before_q'], '{:.2f}')} | "
+                f"{w['back_gap_median']:.1f} | {w['follower_v_median']:.1f}")
+
+    def queue_row(s):
+        w = s["standing"]
+        return (f"{w['queue_accel_mean']:.2f} ({q(w['queue_accel_q'], '{:.2f}')}) | {w['queue_ramp_mean']:.2f} | "
+                f"{w['stuck_runs']} of {s['runs']} | {w['stuck_s_per_run']:.1f} | {w['stuck_merges']}")
+
+    lines += _side_rows(stats, regime_row)
     lines += ["", "Each run's first stopper (the merger whose stop is the run's first): at the merging point and after:", "",
               f"| cell | side | runs with a stop | lane-1 gap at MP p10 / p50 / p90 (finite), m | gap >= {GAP_EDGES[-2]:g} m "
               "or open | its speed at MP p50, m/s | follower speed p50, m/s | MP to stop p50, s | stop x p50, m |",
               "|---|---|---:|---|---:|---:|---:|---:|---:|"]
-    for cell, sides in stats.items():
-        for side in ("sumo", "fast"):
-            f = sides[side]["first_stopper"]
-            lines.append(f"| {cell} | {side} | {f['runs']} | {q(f['gap_q'], '{:.1f}')} | {f['gap_ample']} | "
-                         f"{f['v_mp_median']:.1f} | {f['follower_v_median']:.1f} | {f['to_stop_median']:.1f} | "
-                         f"{f['x_stop_median']:.0f} |")
+    lines += _side_rows(stats, first_stopper_row)
     lines += ["", "Flow-phase mergers by the lane-1 gap they meet at the merging point: share of them, % / of those "
               "that stop, % (count), SUMO | fast:", "",
               "| cell | " + " | ".join(bin_label(b) for b in range(len(GAP_EDGES) - 1)) + " |",
@@ -334,23 +345,13 @@ def markdown(stats: dict) -> str:
               "| cell | side | stoppers per run | still there at the end | standing s per run | wait p10 / p50 / p90 "
               "(mean), s | speed before p10 / p50 / p90, m/s | back gap p50, m | follower speed p50, m/s |",
               "|---|---|---:|---:|---:|---|---|---:|---:|"]
-    for cell, sides in stats.items():
-        for side in ("sumo", "fast"):
-            w, n = sides[side]["standing"], sides[side]["runs"]
-            lines.append(f"| {cell} | {side} | {w['stoppers'] / n:.1f} | {w['still_there']} | "
-                         f"{w['standing_s_per_run']:.0f} | {q(w['wait_q'], '{:.1f}')} ({w['wait_mean']:.1f}) | "
-                         f"{q(w['v_before_q'], '{:.2f}')} | {w['back_gap_median']:.1f} | {w['follower_v_median']:.1f} |")
+    lines += _side_rows(stats, standing_row)
     lines += ["", f"Queues (vehicles below the queue speed, mean over the run; as merge_grid) and the stuck state: at "
               f"least {STUCK_QUEUE} queued on the acceleration lane while lane 1 over the merging zone runs at "
               f"{FAST_LANE1:g} m/s or more:", "",
               "| cell | side | queue accel. lane (runs p10 / p50 / p90) | queue ramp | runs ever stuck | stuck s per run | "
               "merges while stuck |", "|---|---|---|---:|---:|---:|---:|"]
-    for cell, sides in stats.items():
-        for side in ("sumo", "fast"):
-            w = sides[side]["standing"]
-            lines.append(f"| {cell} | {side} | {w['queue_accel_mean']:.2f} ({q(w['queue_accel_q'], '{:.2f}')}) | "
-                         f"{w['queue_ramp_mean']:.2f} | {w['stuck_runs']} of {sides[side]['runs']} | "
-                         f"{w['stuck_s_per_run']:.1f} | {w['stuck_merges']} |")
+    lines += _side_rows(stats, queue_row)
     plabels = [f"{PHASE_EDGES[b]:.2f}-{PHASE_EDGES[b + 1]:.2f}" for b in range(len(PHASE_EDGES) - 1)]
     lines += ["", f"Flow-phase mergers meeting a lane-1 gap of {AMPLE_GAP:g} m or more (both neighbours present) by "
               "their phase in it (0: at the follower, 1: at the leader): share of them, % / of those that stop, % "
@@ -358,6 +359,11 @@ def markdown(stats: dict) -> str:
               "|---|" + "---|" * len(plabels)]
     lines += _share_rows(stats, "per_phase")
     return "\n".join(lines) + "\n"
+
+
+def _side_rows(stats: dict, cells) -> list:
+    """One table row per cell and side (SUMO first): ``| cell | side | cells(side's cell_stats) |``."""
+    return [f"| {cell} | {side} | {cells(sides[side])} |" for cell, sides in stats.items() for side in ("sumo", "fast")]
 
 
 def _share_rows(stats: dict, key: str) -> list:

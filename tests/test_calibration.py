@@ -151,9 +151,10 @@ def test_zmerge_calibrate_end_to_end(tmp_path):
     assert bad.returncode == 2 and "calibrate.elites (99)" in bad.stderr
 
 
-def test_transfer_scores_are_kept_and_reused_only_for_the_same_policy(tmp_path):
+def test_transfer_scores_are_kept_and_reused_only_for_the_same_policy_and_code(tmp_path):
     import hashlib
 
+    from zmerge_jax.apps.score_cache import source_sha256
     from zmerge_jax.apps.transfer import transfer_scores
 
     run = tmp_path / "run"
@@ -161,12 +162,29 @@ def test_transfer_scores_are_kept_and_reused_only_for_the_same_policy(tmp_path):
     (run / "policy.msgpack").write_bytes(b"policy bytes")
     out = tmp_path / "scores"
     out.mkdir()
-    base = dict(policy_sha256=hashlib.sha256(b"policy bytes").hexdigest(), duration=10.0)
+    base = dict(policy_sha256=hashlib.sha256(b"policy bytes").hexdigest(), code_sha256=source_sha256(), duration=10.0)
     kept = {"fast:fast": dict(basis=dict(base, overrides=[], episodes=2), score={"ramp_success_rate_pct": 50.0}),
             "sumo": dict(basis=dict(base, seeds=[1], overrides=[]), score=dict(mean={"x": 1.0}, std={"x": 0.0}))}
     (out / "transfer.json").write_text(json.dumps(kept))
     got = transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2)
     assert got["fast"] == {"fast": {"ramp_success_rate_pct": 50.0}} and got["sumo"]["mean"] == {"x": 1.0}
-    (run / "policy.msgpack").write_bytes(b"another policy")  # retrained: scored again (and this is no checkpoint)
+    # scored by other code (a model changed since): scored again (and this is no checkpoint, so that raises)
+    stale = {k: dict(v, basis=dict(v["basis"], code_sha256="0" * 64)) for k, v in kept.items()}
+    (out / "transfer.json").write_text(json.dumps(stale))
     with pytest.raises(Exception):
         transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2)
+    (out / "transfer.json").write_text(json.dumps(kept))
+    (run / "policy.msgpack").write_bytes(b"another policy")  # retrained: scored again
+    with pytest.raises(Exception):
+        transfer_scores(run, {"fast": ()}, [1], 10.0, out, 2)
+
+
+def test_the_source_hash_follows_the_code(tmp_path):
+    from zmerge_jax.apps.score_cache import source_sha256
+
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("x = 1\n")
+    first = source_sha256(tmp_path, ("pkg",))
+    assert source_sha256(tmp_path, ("pkg",)) == first
+    (tmp_path / "pkg" / "a.py").write_text("x = 2\n")
+    assert source_sha256(tmp_path, ("pkg",)) != first

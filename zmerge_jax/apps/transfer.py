@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from zmerge_jax.apps.score_cache import ScoreCache
+from zmerge_jax.apps.score_cache import ScoreCache, source_sha256
 from zmerge_jax.config import Config
 from zmerge_jax.training.loop import score_checkpoint
 
@@ -47,9 +47,9 @@ def transfer_scores(run_dir: str | Path, simulators: dict, sumo_seeds, duration:
     ``simulators`` (name -> config overrides, e.g. ``surrogate_overrides``; ``episodes`` roads) and in SUMO
     (``sumo_seeds``). Returns ``{"fast": {name: summary}, "sumo": {"mean", "std"}, "sumo_dir"}``.
 
-    Each score is kept in ``out/transfer.json`` with what it was computed from (the policy file's hash and
-    its settings); a later call returns a kept score whose policy and settings are the same instead of
-    computing it again.
+    Each score is kept in ``out/transfer.json`` with what it was computed from (the policy file's hash, its
+    settings and ``score_cache.source_sha256``, the code's); a later call returns a kept score whose policy,
+    settings and code are the same instead of computing it again.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -57,8 +57,10 @@ def transfer_scores(run_dir: str | Path, simulators: dict, sumo_seeds, duration:
     policy = hashlib.sha256(policy_file.read_bytes()).hexdigest() if policy_file.is_file() else None
     kept = ScoreCache(out / "transfer.json")
 
+    code = source_sha256()
+
     def score(name: str, basis: dict, compute):
-        return kept.get(name, dict(policy_sha256=policy, duration=duration, **basis), compute)
+        return kept.get(name, dict(policy_sha256=policy, code_sha256=code, duration=duration, **basis), compute)
 
     def fast_score(overrides):
         return score_checkpoint(run_dir, episodes=episodes, overrides=tuple(overrides), references=False,

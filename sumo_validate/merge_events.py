@@ -27,7 +27,9 @@ it met at the merging point, how long it took to stop and where); then the merge
 also mergers queued behind it) by lane-1 gap: how many meet each gap, the share of those that stop, and
 their speed at the merging point; those meeting an ample gap by their phase in it; so that the two
 simulators' chance of a first stop can be read as (how often a merger meets each gap) x (how often it stops
-there).
+there). Over every merger of a run (``standing_stats``): how long the stoppers stand and how they get in;
+per run (``queue_record``): the queues as ``merge_grid`` counts them and the seconds *stuck* (a queue of
+``STUCK_QUEUE`` or more beside a lane 1 flowing at ``FAST_LANE1`` m/s or more; docs/sim2sim.md 6.9).
 """
 from __future__ import annotations
 

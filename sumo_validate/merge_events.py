@@ -158,15 +158,18 @@ def merger_records(traj, geo: Geometry) -> dict:
 
 
 def queue_record(traj, geo: Geometry) -> dict:
-    """One run's queues as ``zmerge_jax.metrics.queue_lengths`` counts them (vehicles below ``queue_speed`` on the
-    acceleration lane and on the on-ramp's last stretch, mean over the steps), and the *stuck* state: the seconds
+    """One run's acceleration-lane and on-ramp queues, each step's by ``zmerge_jax.metrics.zone_queues`` on
+    ``ramp_queue_zones`` (the simulator's own metric), mean over the steps; and the *stuck* state: the seconds
     with at least ``STUCK_QUEUE`` vehicles queued on the acceleration lane while lane 1 over the merging zone
     runs at ``FAST_LANE1`` m/s or more on average, and the merges from the acceleration lane in those seconds."""
+    import jax
+
+    from zmerge_jax.metrics import ramp_queue_zones, zone_queues
+
     x, v, lane, active = (np.asarray(getattr(traj, k)) for k in ("x", "v", "lane", "active"))
     active = active.astype(bool)
-    slow0 = active & (lane == 0) & (v < geo.queue_speed)
-    accel = (slow0 & (x >= geo.merge_start) & (x <= geo.accel_lane_end)).sum(1)
-    ramp = (slow0 & (x >= geo.ramp_start) & (x < geo.merge_start)).sum(1)
+    steps = type(traj)(*(np.asarray(a) for a in (x, v, lane, active)))
+    accel, ramp = np.asarray(jax.vmap(lambda veh: zone_queues(veh, ramp_queue_zones(geo), geo.queue_speed))(steps)).T
     zone1 = active & (lane == 1) & (x >= geo.merge_start) & (x <= geo.accel_lane_end)
     n1 = zone1.sum(1)
     v1 = np.where(zone1, v, 0.0).sum(1) / np.maximum(n1, 1)
@@ -204,12 +207,17 @@ def flow_phase(run: dict) -> dict:
     return {k: v[keep] for k, v in rec.items()}
 
 
+def _pool(records: list, key: str) -> np.ndarray:
+    """``key``'s arrays of several ``merger_records`` (or subsets of them) end to end."""
+    return np.concatenate([r[key] for r in records]) if records else np.zeros(0)
+
+
 def standing_stats(runs: list, duration: float) -> dict:
     """Every run's mergers that stop on the acceleration lane (not only the flow phase's): how many, how long
     they stand (first stop to merge; those still there at ``duration`` s counted apart), and how they get in: their
     speed the step before, the gap to the lane-1 follower and its speed right after."""
     def pooled(key):
-        return np.concatenate([r["mergers"][key] for r in runs]) if runs else np.zeros(0)
+        return _pool([r["mergers"] for r in runs], key)
 
     stopped, merged = pooled("stopped").astype(bool), pooled("merged").astype(bool)
     t_stop, t_merge = pooled("t_stop"), pooled("t_merge")
@@ -239,7 +247,7 @@ def cell_stats(runs: list, duration: float = None) -> dict:
     flow = [flow_phase(r) for r in runs]
 
     def pooled(key):
-        return np.concatenate([f[key] for f in flow]) if flow else np.zeros(0)
+        return _pool(flow, key)
 
     gap, stopped, fv, v_mp, x_stop, phase = (pooled(k) for k in ("gap", "stopped", "follower_v", "v_mp", "x_stop",
                                                                   "phase"))

@@ -60,11 +60,16 @@ def zone_queue(veh: VehicleState, lane, lo, hi, queue_speed):
     return zone_queues(veh, [(lane, lo, hi)], queue_speed)[0]
 
 
+def ramp_queue_zones(road):
+    """The zones ``(lane, lo, hi)`` of the acceleration-lane and on-ramp queues (``road``: anything with
+    ``merge_start``, ``accel_lane_end`` and ``ramp_start``)."""
+    return [(0, road.merge_start, road.accel_lane_end), (0, road.ramp_start, road.merge_start)]
+
+
 def queue_lengths(params: SimParams, veh: VehicleState, num_lanes: int):
     """(acceleration-lane queue, pre-merging-zone mainline queue, on-ramp queue), vehicles."""
     road, q = params.road, params.metrics.queue_speed
-    zones = ([(0, road.merge_start, road.accel_lane_end), (0, road.ramp_start, road.merge_start)]
-             + [(lane, road.warmup_end, road.merge_start) for lane in range(1, num_lanes)])
+    zones = ramp_queue_zones(road) + [(lane, road.warmup_end, road.merge_start) for lane in range(1, num_lanes)]
     queues = zone_queues(veh, zones, q)
     return queues[0], jnp.sum(queues[2:]), queues[1]
 

@@ -313,3 +313,57 @@ def test_advice_on_the_acceleration_lanes_candidates_equals_advice_on_every_slot
     np.testing.assert_array_equal(np.isfinite(np.asarray(aa)), np.isfinite(np.asarray(ab)))
     finite = np.isfinite(np.asarray(ab))
     np.testing.assert_array_equal(np.asarray(aa)[finite], np.asarray(ab)[finite])
+
+
+def _advice_setup(small, quiet_params, x, v, lane):
+    from zmerge_jax.dynamics import idm
+    from zmerge_jax.dynamics.neighbours import lane_neighbours
+
+    sim, _, _ = small
+    d = quiet_params.driver
+    state = sim.state_from_arrays(quiet_params, x, v, lane)
+    v0 = idm.desired_speed(d, quiet_params.road.speed_limit)
+    return sim, state.vehicles, lane_neighbours(sim.layout, state.sorted_keys, (1, -1)), v0, idm.free_term(d, state.vehicles.v, v0)
+
+
+def test_a_merger_follows_the_queue_mate_that_has_just_got_in_ahead_of_it(small, quiet_params):
+    # SUMO's lane changer decides from the most downstream vehicle on and moves each at once, so the merger behind a
+    # queue-mate that changes left in this step plans against it in lane 1, not against the lane-1 leader beyond.
+    from zmerge_jax.dynamics import strategic
+
+    end = float(quiet_params.road.accel_lane_end)
+    sim, veh, nbs, v0, free = _advice_setup(small, quiet_params, [end - 22.5, end - 30.0], [0.0, 0.2], [0, 0])
+    own_lead = nbs[0]
+    n = sim.num_slots
+    slots = jnp.arange(n, dtype=jnp.int32)
+    urgent = slots < 2
+    remaining = jnp.full((n,), 10.0)
+    left_space = quiet_params.road.accel_lane_end - veh.x
+    args = (urgent, remaining, left_space, v0, free)
+    held = strategic.behind_changed_leader(quiet_params, veh, own_lead, slots == 0, *args)
+    assert float(held[1]) < 0.2 - 1e-3            # the merger slows behind the one now ahead of it in lane 1
+    assert not bool(jnp.isfinite(held[0]))         # nothing for the one that changed
+    none = strategic.behind_changed_leader(quiet_params, veh, own_lead, jnp.zeros((n,), bool), *args)
+    assert not bool(jnp.isfinite(none).any())      # no change ahead: no advice
+
+
+def test_an_own_advice_below_vmin_does_not_hide_the_other(small, quiet_params):
+    # A slow urgent merger blocked by both lane-1 neighbours and letting the follower pass has two advices of its own:
+    # fall in behind the leader (0 here) and slow down to be passed (below vMin here). SUMO tests each against
+    # [vMin, vMax] on its own; taking their minimum first dropped both and the merger crept on.
+    from zmerge_jax.dynamics import strategic
+    from zmerge_jax.dynamics.lane_change import gap_tests
+
+    end = float(quiet_params.road.accel_lane_end)
+    merger_x = end - 13.6
+    x = [merger_x, merger_x + 6.0, merger_x - 7.2]      # merger on lane 0; lane-1 leader and follower overlapping it
+    sim, veh, nbs, v0, free = _advice_setup(small, quiet_params, x, [0.16, 0.1, 0.0], [0, 1, 1])
+    lead, foll = nbs[2], nbs[3]
+    lead_ok, foll_ok = gap_tests(quiet_params, veh, lead, foll)
+    assert not bool(lead_ok[0]) and not bool(foll_ok[0])
+    n = sim.num_slots
+    slots = jnp.arange(n, dtype=jnp.int32)
+    advice = strategic.merge_advice(quiet_params, veh, slots, jnp.ones((n,), bool), slots == 0, jnp.full((n,), 1.7),
+                                    quiet_params.road.accel_lane_end - veh.x, lead, foll, lead_ok, foll_ok, v0, free)
+    own = strategic.collect(n, (advice.dest, advice.value))
+    assert float(own[0]) == pytest.approx(0.0, abs=1e-6)

@@ -61,7 +61,10 @@ def test_an_ample_gap_can_end_at_the_dead_end_in_both_simulators(tmp_path):
 def test_a_queue_at_the_dead_end_waits_for_a_fast_stream_and_then_discharges(tmp_path):
     """The queue family (docs/sim2sim.md 6.9): six vehicles standing at the dead end beside a 24 m/s stream with
     55 m gaps. In both simulators no stream vehicle brakes for them, and all six get into lane 1 only once the
-    stream has passed. (The order in which the queue then gets in differs, 6.9: not asserted here.)"""
+    stream has passed; then the queue gets in in the same order in both (the front one into the same gap) and the
+    last of it within 2 s of SUMO's. The order failed before 6.10 (the front one got in last, 10.4 s after SUMO's):
+    a merger planned against the lane-1 leader beyond the queue-mate that had just got in ahead of it, and an
+    own advice below vMin hid the other one (docs/sim2sim.md 6.10)."""
     res = scenes.run(DEFAULT_CONFIG, names=["queue-u24-g55"], settings=SumoSettings(cache_dir=str(tmp_path)),
                      family=scenes.QUEUE)
     (r,) = res["scenes"]
@@ -75,6 +78,8 @@ def test_a_queue_at_the_dead_end_waits_for_a_fast_stream_and_then_discharges(tmp
         assert o["gap"] >= 9, scenes.report(res)          # the whole stream ahead of the front vehicle
     assert v[:, stream][active[:, stream]].min() >= 24.0 - 1e-3   # nobody in the stream braked
     assert r["zmerge"]["merge_t"] > passed and r["sumo"]["merge_t"] > passed
+    assert r["agree"] and r["zmerge"]["gap"] == r["sumo"]["gap"], scenes.report(res)
+    assert abs(r["zmerge"]["queue_last_t"] - r["sumo"]["queue_last_t"]) <= 2.0, scenes.report(res)
 
 
 def test_queue_scene_validation():

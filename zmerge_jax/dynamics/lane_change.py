@@ -264,6 +264,9 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     direction = jnp.where(control.lane_change_mask, jnp.where(req_ok, req, 0), direction).astype(jnp.int32)
 
     changed = direction != 0
+    if lc2013:  # the merger behind one that has just got in (SUMO's sequential changer; strategic.behind_changed_leader)
+        lc_advice = jnp.minimum(lc_advice, strategic.behind_changed_leader(
+            params, veh, own_lead, direction == 1, urgent & strategic_left & hv, remaining, left_space, v0, free))
     blocked = strategic_left & hv & ~changed
     zero = jnp.zeros_like(sg_left)
     return LaneChangeResult(

@@ -22,7 +22,11 @@ its leader and follower in lane 1.
   remaining time, (b) brake (at most ``decel``) to follow the merger where braking for one second would open
   a secure gap, (c) brake at ``decel`` where the gap will open within the remaining time, or else (d) keep
   its speed (or the merger's + ``HELP_OVERTAKE`` where that is higher) and pass, while the merger slows to let it pass.
-  Blocked only by the leader, it asks the follower for a safe following speed behind it.
+  Blocked only by the leader, it asks the follower for a safe following speed behind it. The merger's own
+  advices (fall in behind, slow to be passed) are tested against the usable range each on its own.
+- **Behind a changed leader** (``behind_changed_leader``): SUMO's lane changer goes from the most downstream
+  vehicle upstream and moves each at once; an urgent merger whose acceleration-lane leader changes left in
+  this step plans against it as its new lane-1 leader, as SUMO's does.
 - **Patch speed**: every vehicle takes the lowest advice within ``[max(0, v - decel dt), vMax]`` (vMax:
   its car-following speed), blended ``lc_cooperative_speed x advice + (1 - lc_cooperative_speed) x vMax``;
   advice outside that range is ignored (so a follower never brakes harder than ``decel`` for a merger).
@@ -226,8 +230,9 @@ def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remai
                             jnp.where(brake_to_follow, vsafe, jnp.where(brake_eventually, neigh_new, vhelp)))
     passed = asks & ~cut_in & ~brake_to_follow & ~brake_eventually & ~slow_then
     overtake_by_f = gap_f + (L + min_gap) + L + idm.secure_gap(d, p, vhelp)
-    own = jnp.minimum(own, jnp.where(passed, jnp.maximum(vhelp - overtake_by_f / remaining, v - d.decel * dt),
-                                     jnp.inf))
+    # a second advice of the merger's own (SUMO keeps each in myLCAccelerationAdvices and tests each against
+    # [vMin, vMax] on its own: one below vMin is dropped without dropping the other)
+    own_pass = jnp.where(passed, jnp.maximum(vhelp - overtake_by_f / remaining, v - d.decel * dt), jnp.inf)
     # blocked by the leader only: the follower keeps a safe speed behind the merger
     keep_behind = urgent & ~overtakes & foll_exists & ~blocked_foll & blocked_lead
     safe1 = _follow(d, v_f, gap_f + dt * planned, planned, v0, fmin_gap, dt, free_f)
@@ -239,10 +244,42 @@ def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remai
         return jnp.where(adv >= slot_min - 1e-6, adv, jnp.inf)
 
     dest = jnp.concatenate([jnp.where(urgent, q, n), jnp.where(overtakes, li, n), jnp.where(asks | keep_behind, fi, n)])
-    values = jnp.concatenate([usable(own, vmin), usable(to_leader, min_next_speed(d, v_l, dt)),
+    values = jnp.concatenate([jnp.minimum(usable(own, vmin), usable(own_pass, vmin)),
+                              usable(to_leader, min_next_speed(d, v_l, dt)),
                               usable(to_follower, min_next_speed(d, v_f, dt))])
     blocking = scatter_min(jnp.ones((n,), jnp.int32), jnp.where(asks, fi, n), jnp.zeros(q.shape, jnp.int32)) == 0
     return MergeAdvice(dest=dest, value=values, blocking_follower=blocking)
+
+
+def behind_changed_leader(params: SimParams, veh: VehicleState, own_lead: Neighbour, changed_left, urgent, remaining,
+                          left_space, v0, free):
+    """informLeader against the lane-1 leader that SUMO's sequential lane changer shows an urgent merger: its
+    own-lane leader on the acceleration lane when that one changes left in this step.
+
+    SUMO's ``MSLaneChanger`` decides vehicle by vehicle from the most downstream one and moves each at once,
+    so a merger decides after its leader on the acceleration lane has moved into lane 1 right ahead of it, and
+    follows it there (not blocked: a safe following speed; blocked: fall in behind it). This model decides all
+    at once on the state before the changes; without this advice such a merger still plans against the lane-1
+    leader beyond and starts past the vehicle that has just got in ahead of it (docs/sim2sim.md 6.10).
+    ``own_lead`` (N,): each slot's leader in its own lane before the changes; ``changed_left`` (N,): the
+    changes left of this step. Returns (N,) advice (inf: none), only advice >= the slot's vMin."""
+    d = params.driver
+    dt = params.sim.step_length
+    li = jnp.maximum(own_lead.slot, 0)
+    applies = (urgent & (veh.lane == 0) & ~changed_left & own_lead.exists & take(changed_left, li))
+    x_l, v_l, a_l = take(veh.x, li), take(veh.v, li), take(veh.accel, li)
+    v = veh.v
+    planned = jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free))
+    gap = x_l - d.length - veh.x - veh.min_gap
+    neigh_next_speed = v_l - dt * jnp.maximum(1.0, -a_l)
+    neigh_next_gap = gap + dt * (neigh_next_speed - planned)
+    vmin = min_next_speed(d, v, dt)
+    target = jnp.maximum(vmin, _follow(d, v, neigh_next_gap, neigh_next_speed, v0, veh.min_gap, dt, free))
+    blocked = (gap < 0.0) | (gap < idm.secure_gap(d, v, v_l) / d.lc_assertive)
+    fall_decel = jnp.minimum(d.decel, jnp.maximum(MIN_FALLBEHIND, (v - target) / remaining))
+    fall_speed = jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
+    advice = jnp.where(blocked & (target < v), fall_speed, target)
+    return jnp.where(applies & (advice >= vmin - 1e-6), advice, jnp.inf)
 
 
 def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, blocked, right_lead: Neighbour, v0,

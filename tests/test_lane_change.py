@@ -330,6 +330,7 @@ def test_a_merger_follows_the_queue_mate_that_has_just_got_in_ahead_of_it(small,
     # SUMO's lane changer decides from the most downstream vehicle on and moves each at once, so the merger behind a
     # queue-mate that changes left in this step plans against it in lane 1, not against the lane-1 leader beyond.
     from zmerge_jax.dynamics import strategic
+    from zmerge_jax.dynamics.lane_change import gap_tests
 
     end = float(quiet_params.road.accel_lane_end)
     sim, veh, nbs, v0, free = _advice_setup(small, quiet_params, [end - 22.5, end - 30.0], [0.0, 0.2], [0, 0])
@@ -339,11 +340,15 @@ def test_a_merger_follows_the_queue_mate_that_has_just_got_in_ahead_of_it(small,
     urgent = slots < 2
     remaining = jnp.full((n,), 10.0)
     left_space = quiet_params.road.accel_lane_end - veh.x
+    lead_ok, _ = gap_tests(quiet_params, veh, own_lead, own_lead)
     args = (urgent, remaining, left_space, v0, free)
-    held = strategic.behind_changed_leader(quiet_params, veh, own_lead, slots == 0, *args)
+    every = (slots, jnp.ones((n,), bool))
+    held = strategic.collect(n, strategic.behind_changed_leader(quiet_params, veh, *every, own_lead, lead_ok,
+                                                                slots == 0, *args))
     assert float(held[1]) < 0.2 - 1e-3            # the merger slows behind the one now ahead of it in lane 1
     assert not bool(jnp.isfinite(held[0]))         # nothing for the one that changed
-    none = strategic.behind_changed_leader(quiet_params, veh, own_lead, jnp.zeros((n,), bool), *args)
+    none = strategic.collect(n, strategic.behind_changed_leader(quiet_params, veh, *every, own_lead, lead_ok,
+                                                                jnp.zeros((n,), bool), *args))
     assert not bool(jnp.isfinite(none).any())      # no change ahead: no advice
 
 

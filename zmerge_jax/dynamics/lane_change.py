@@ -246,7 +246,6 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
               strategic.slow_down_for_blocked(params, veh, q1, q1_valid, blocked_now, r_lead, v0, free)]
     if lc2013:
         pieces.append((slots, np_advice))
-    lc_advice = strategic.collect(n, *pieces)
     go_left = hv & want_left & safe_left
     go_right = hv & want_right & safe_right
     direction = jnp.where(go_left, 1, jnp.where(go_right, -1, 0)).astype(jnp.int32)
@@ -265,8 +264,10 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
 
     changed = direction != 0
     if lc2013:  # the merger behind one that has just got in (SUMO's sequential changer; strategic.behind_changed_leader)
-        lc_advice = jnp.minimum(lc_advice, strategic.behind_changed_leader(
-            params, veh, own_lead, direction == 1, urgent & strategic_left & hv, remaining, left_space, v0, free))
+        lead_ok_own, _ = gap_tests(params, veh, own_lead, own_lead, model)
+        pieces.append(strategic.behind_changed_leader(params, veh, q, q_valid, own_lead, lead_ok_own, direction == 1,
+                                                      urgent & strategic_left & hv, remaining, left_space, v0, free))
+    lc_advice = strategic.collect(n, *pieces)
     blocked = strategic_left & hv & ~changed
     zero = jnp.zeros_like(sg_left)
     return LaneChangeResult(

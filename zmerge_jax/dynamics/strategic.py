@@ -108,6 +108,17 @@ def _follow(d, v, net_gap, v_leader, v0, s0, dt, free):
     return idm.follow_speed(d, v, net_gap + s0, v_leader, True, v0, s0, dt, free)
 
 
+def _behind_leader(d: DriverParams, v, planned, gap_l, v_l, a_l, remaining, v0, s0, dt, free):
+    """informLeader's speeds behind the lane-1 leader at ``gap_l`` (excluding ``s0``): ``target``, the safe
+    following speed (at least vMin), and ``fall``, falling in behind it (at least ``MIN_FALLBEHIND`` m/s^2 spread
+    over the ``remaining`` seconds, at most ``decel``, no faster than ``planned``)."""
+    neigh_next_speed = v_l - dt * jnp.maximum(1.0, -a_l)
+    neigh_next_gap = gap_l + dt * (neigh_next_speed - planned)
+    target = jnp.maximum(min_next_speed(d, v, dt), _follow(d, v, neigh_next_gap, neigh_next_speed, v0, s0, dt, free))
+    fall_decel = jnp.minimum(d.decel, jnp.maximum(MIN_FALLBEHIND, (v - target) / remaining))
+    return target, jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
+
+
 def urgency(params: SimParams, veh: VehicleState, lookahead, wants: jax.Array):
     """(urgent (N,), remaining seconds (N,), distance to the dead end (N,)) of vehicles that ``wants`` to leave
     the acceleration lane; the look-ahead speed is the updated one."""
@@ -180,17 +191,13 @@ def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remai
     li = jnp.maximum(at_q(lead.slot), 0)
     v_l, a_l = take(veh.v, li), take(veh.accel, li)
     gap_l = take(veh.x, li) - L - x - min_gap
-    neigh_next_speed = v_l - dt * jnp.maximum(1.0, -a_l)
-    neigh_next_gap = gap_l + dt * (neigh_next_speed - planned)
-    target = jnp.maximum(vmin, _follow(d, v, neigh_next_gap, neigh_next_speed, v0, min_gap, dt, free_q))
+    target, fall_speed = _behind_leader(d, v, planned, gap_l, v_l, a_l, remaining, v0, min_gap, dt, free_q)
     overtake_dist = jnp.maximum(0.0, gap_l + (L + take(veh.min_gap, li)) + L + idm.secure_gap(d, v_l, v))
     dv = planned - v_l
     overtake_time = jnp.where(dv > 0, overtake_dist / jnp.maximum(dv, idm.NUMERICAL_EPS), remaining + 1.0)
     is_congested = congested(d, params.road.speed_limit, v, congested_limit)
     cannot_overtake = ((dv < 0) | (~is_congested & (d.overtake_right < 0.5))
                        | (left_space - brake_gap(d, v, dt) < overtake_dist) | (remaining < overtake_time))
-    fall_decel = jnp.minimum(d.decel, jnp.maximum(MIN_FALLBEHIND, (v - target) / remaining))
-    fall_speed = jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
     slows = target < v
     own = jnp.where(blocked_lead & cannot_overtake, jnp.where(slows, fall_speed, target),
                     jnp.where(urgent & lead_exists & ~blocked_lead, target, jnp.inf))
@@ -251,8 +258,8 @@ def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remai
     return MergeAdvice(dest=dest, value=values, blocking_follower=blocking)
 
 
-def behind_changed_leader(params: SimParams, veh: VehicleState, own_lead: Neighbour, changed_left, urgent, remaining,
-                          left_space, v0, free):
+def behind_changed_leader(params: SimParams, veh: VehicleState, q, q_valid, own_lead: Neighbour, lead_ok,
+                          changed_left, urgent, remaining, left_space, v0, free) -> tuple:
     """informLeader against the lane-1 leader that SUMO's sequential lane changer shows an urgent merger: its
     own-lane leader on the acceleration lane when that one changes left in this step.
 
@@ -261,25 +268,25 @@ def behind_changed_leader(params: SimParams, veh: VehicleState, own_lead: Neighb
     follows it there (not blocked: a safe following speed; blocked: fall in behind it). This model decides all
     at once on the state before the changes; without this advice such a merger still plans against the lane-1
     leader beyond and starts past the vehicle that has just got in ahead of it (docs/sim2sim.md 6.10).
-    ``own_lead`` (N,): each slot's leader in its own lane before the changes; ``changed_left`` (N,): the
-    changes left of this step. Returns (N,) advice (inf: none), only advice >= the slot's vMin."""
+    Computed on the K slots ``q`` where ``q_valid`` (every urgent merger among them, as for ``merge_advice``);
+    the rest is per slot (N,): ``own_lead`` each slot's leader in its own lane before the changes, ``lead_ok``
+    the lane-change gap test against it as a lane-1 leader (``lane_change.gap_tests``), ``changed_left`` the
+    changes left of this step. Returns ``(dest, value)`` (K,) for ``collect`` (inf: none; only advice >= the
+    slot's vMin)."""
     d = params.driver
     dt = params.sim.step_length
-    li = jnp.maximum(own_lead.slot, 0)
-    applies = (urgent & (veh.lane == 0) & ~changed_left & own_lead.exists & take(changed_left, li))
-    x_l, v_l, a_l = take(veh.x, li), take(veh.v, li), take(veh.accel, li)
-    v = veh.v
-    planned = jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free))
-    gap = x_l - d.length - veh.x - veh.min_gap
-    neigh_next_speed = v_l - dt * jnp.maximum(1.0, -a_l)
-    neigh_next_gap = gap + dt * (neigh_next_speed - planned)
-    vmin = min_next_speed(d, v, dt)
-    target = jnp.maximum(vmin, _follow(d, v, neigh_next_gap, neigh_next_speed, v0, veh.min_gap, dt, free))
-    blocked = (gap < 0.0) | (gap < idm.secure_gap(d, v, v_l) / d.lc_assertive)
-    fall_decel = jnp.minimum(d.decel, jnp.maximum(MIN_FALLBEHIND, (v - target) / remaining))
-    fall_speed = jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
-    advice = jnp.where(blocked & (target < v), fall_speed, target)
-    return jnp.where(applies & (advice >= vmin - 1e-6), advice, jnp.inf)
+    n = veh.x.shape[-1]
+    li = jnp.maximum(take(own_lead.slot, q), 0)
+    applies = (q_valid & take(urgent, q) & (take(veh.lane, q) == 0) & ~take(changed_left, q)
+               & take(own_lead.exists, q) & take(changed_left, li))
+    v, x, min_gap, free_q = take(veh.v, q), take(veh.x, q), take(veh.min_gap, q), take(free, q)
+    planned = jnp.minimum(v, idm.stop_speed(d, v, take(left_space, q), v0, dt, free_q))
+    gap = take(veh.x, li) - d.length - x - min_gap
+    target, fall_speed = _behind_leader(d, v, planned, gap, take(veh.v, li), take(veh.accel, li), take(remaining, q),
+                                        v0, min_gap, dt, free_q)
+    advice = jnp.where(~take(lead_ok, q) & (target < v), fall_speed, target)
+    ok = applies & (advice >= min_next_speed(d, v, dt) - 1e-6)
+    return jnp.where(ok, q, n), jnp.where(ok, advice, jnp.inf)
 
 
 def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, blocked, right_lead: Neighbour, v0,

@@ -1,7 +1,7 @@
-# The fast simulator calibrated to SUMO by `zmerge calibrate` (2026-12-20):
+# The fast simulator calibrated to SUMO by `zmerge calibrate` (2026-12-21):
 # from configs/default.yaml
-# fit loss 0.821 (uncalibrated 1.358); gaps in docs/sim2sim.md.
+# fit loss 0.942 (uncalibrated 1.486); gaps in docs/sim2sim.md.
 # SUMO's vTypes still take driver.*; only the fast simulator scales these parameters.
 surrogate:
   params: [lc_assertive, lc_cooperative, lc_speed_gain]
-  scales: [0.9885, 0.9863, 1.23]
+  scales: [0.9274, 1, 1.217]

@@ -62,7 +62,7 @@ def test_a_queue_at_the_dead_end_waits_for_a_fast_stream_and_then_discharges(tmp
     """The queue family (docs/sim2sim.md 6.9): six vehicles standing at the dead end beside a 24 m/s stream with
     55 m gaps. In both simulators no stream vehicle brakes for them, and all six get into lane 1 only once the
     stream has passed; then the queue gets in in the same order in both (the front one into the same gap) and the
-    last of it within 2 s of SUMO's. The order failed before 6.10 (the front one got in last, 10.4 s after SUMO's):
+    last of it within 2 s of SUMO's. The order failed before 6.10 (the front one got in last, 10.5 s after SUMO's):
     a merger planned against the lane-1 leader beyond the queue-mate that had just got in ahead of it, and an
     own advice below vMin hid the other one (docs/sim2sim.md 6.10)."""
     res = scenes.run(DEFAULT_CONFIG, names=["queue-u24-g55"], settings=SumoSettings(cache_dir=str(tmp_path)),

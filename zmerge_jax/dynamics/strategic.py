@@ -108,6 +108,12 @@ def _follow(d, v, net_gap, v_leader, v0, s0, dt, free):
     return idm.follow_speed(d, v, net_gap + s0, v_leader, True, v0, s0, dt, free)
 
 
+def _planned_speed(d: DriverParams, v, left_space, v0, dt, free):
+    """informLeader's ``plannedSpeed``: the merger's speed, at most its stop speed for the dead end ``left_space``
+    ahead."""
+    return jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free))
+
+
 def _behind_leader(d: DriverParams, v, planned, gap_l, v_l, a_l, remaining, v0, s0, dt, free):
     """informLeader's speeds behind the lane-1 leader at ``gap_l`` (excluding ``s0``): ``target``, the safe
     following speed (at least vMin), and ``fall``, falling in behind it (at least ``MIN_FALLBEHIND`` m/s^2 spread
@@ -187,7 +193,7 @@ def merge_advice(params: SimParams, veh: VehicleState, q, q_valid, urgent, remai
     blocked_foll = urgent & foll_exists & ~at_q(foll_ok)
 
     # --- informLeader ------------------------------------------------------------------------------
-    planned = jnp.minimum(v, idm.stop_speed(d, v, left_space, v0, dt, free_q))
+    planned = _planned_speed(d, v, left_space, v0, dt, free_q)
     li = jnp.maximum(at_q(lead.slot), 0)
     v_l, a_l = take(veh.v, li), take(veh.accel, li)
     gap_l = take(veh.x, li) - L - x - min_gap
@@ -280,7 +286,7 @@ def behind_changed_leader(params: SimParams, veh: VehicleState, q, q_valid, own_
     applies = (q_valid & take(urgent, q) & (take(veh.lane, q) == 0) & ~take(changed_left, q)
                & take(own_lead.exists, q) & take(changed_left, li))
     v, x, min_gap, free_q = take(veh.v, q), take(veh.x, q), take(veh.min_gap, q), take(free, q)
-    planned = jnp.minimum(v, idm.stop_speed(d, v, take(left_space, q), v0, dt, free_q))
+    planned = _planned_speed(d, v, take(left_space, q), v0, dt, free_q)
     gap = take(veh.x, li) - d.length - x - min_gap
     target, fall_speed = _behind_leader(d, v, planned, gap, take(veh.v, li), take(veh.accel, li), take(remaining, q),
                                         v0, min_gap, dt, free_q)

@@ -20,6 +20,7 @@ ENVS = 16      # small batches: view_min_envs is lowered to 1 so that they are c
 SLOTS = 48     # slots per road (jams at 1.5x demand need more than the views)
 VIEW = 20
 SMALL = 12     # the smaller view tier
+SIM_RUNS = pytest.mark.xdist_group("compaction_sim_runs")  # one worker builds the module's rollouts once (make test: -n 2)
 
 
 def _config(*overrides):
@@ -57,6 +58,7 @@ def _assert_same(tree, ref, rtol, atol):
             np.testing.assert_array_equal(a, b, err_msg=name)
 
 
+@SIM_RUNS
 def test_views_equal_all_slots(sim_runs):
     """Every field of every slot (empty ones too), every counter and every per-step metric: discrete ones exactly,
     floats to 1e-4 relative: on all 128 slots the strategic advice is computed on the acceleration lane's
@@ -66,6 +68,7 @@ def test_views_equal_all_slots(sim_runs):
     _assert_same(on, plain, rtol=1e-4, atol=1e-3)
 
 
+@SIM_RUNS
 def test_the_rollout_used_views_and_the_fallback(sim_runs):
     """The check above covers every branch: steps where enough roads fit the smaller views, steps where they
     fit only the larger ones, jammed steps where too many fit neither (all slots), and roads too full for a
@@ -100,6 +103,7 @@ def test_bucket_sizes():
     assert compaction.bucket_sizes(1, 0.5) == (0, 1)
 
 
+@SIM_RUNS
 def test_step_envs_with_batched_params_traces_once(sim_runs):
     sim, params, _, _ = sim_runs
     batched = jax.tree.map(lambda x: np.broadcast_to(x, (ENVS,) + np.shape(x)), params)
@@ -117,8 +121,10 @@ def test_step_envs_with_batched_params_traces_once(sim_runs):
 
 
 def test_environment_on_views_matches_all_slots():
-    """The multi-agent step (random actions, auto-reset after 120 steps, RSU latency)."""
-    cfg = _config("env.episode_steps=120", "v2x.latency_steps=1")
+    """The multi-agent step (random actions, auto-reset after 120 steps, RSU latency), on one view tier: the
+    environment steps its roads through the same ``compaction`` call whatever the tiers (both tiers are checked on
+    the simulator above), and each tier is one more copy of the whole step to compile (measured 18 s of 67 s)."""
+    cfg = _config("env.episode_steps=120", "v2x.latency_steps=1", "sim.small_view_slots=0")
     env, params = MergeEnv.from_config(cfg)
     off = dataclasses.replace(env, sim=dataclasses.replace(env.sim, view_slots=0))
     policy = random_policy(env)

@@ -22,6 +22,7 @@ OVERRIDES = ("traffic.max_vehicles=64",)
 SEED = 3
 EXCERPT_S = 10.0
 FPS = 5.0
+RECORDED = pytest.mark.xdist_group("render_recorded")  # one worker records the excerpt once (make test: -n 2)
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +45,7 @@ def expected_steps(cfg, start_s=0.0, end_s=EXCERPT_S, fps=FPS):
                       int(round(1 / (fps * cfg.sim.step_length)))))
 
 
+@RECORDED
 def test_sumo_above_the_fast_simulator_on_a_10_s_excerpt(recorded):
     cfg, (sumo, fast), _ = recorded
     steps = int(round(EXCERPT_S / cfg.sim.step_length))
@@ -58,6 +60,7 @@ def test_sumo_above_the_fast_simulator_on_a_10_s_excerpt(recorded):
     assert not np.array_equal(sumo.vehicles["x"], fast.vehicles["x"])
 
 
+@RECORDED
 def test_vehicles_drawn_match_the_states_active_slots(recorded, spec):
     """Each drawn rectangle is an active slot of the state at that step (count and lane), computed again here
     by the project's own rollout (``scan_env_steps``), its colour is its type's, and the actions marked are the
@@ -91,6 +94,7 @@ def test_vehicles_drawn_match_the_states_active_slots(recorded, spec):
     assert checked_frames > 10
 
 
+@RECORDED
 def test_each_output_kind_has_its_frames(recorded, tmp_path):
     from PIL import Image
 

@@ -1,7 +1,8 @@
 """``zmerge reproduce --quick`` end to end with real SUMO: every cell, the figures, resuming, failures, bad input.
 
-One quick run (module fixture) serves every test that needs one. It is kept small: the four methods at two PRs,
-one seed each, 40 s in SUMO and ``TRAIN_STEPS`` of smoke training, since what is checked is the pipeline, not a
+One quick run (module fixture) serves every test that needs one. It is kept small: the four methods at one PR
+(``--prs 0.6``: each SUMO unit is a process of its own, started, compiled and scored, so every PR more costs a
+unit per method and reference policy; more than one PR is the same loop), one seed each, 40 s in SUMO and ``TRAIN_STEPS`` of smoke training, since what is checked is the pipeline, not a
 result. Its processes (this one, the interrupted run and every SUMO worker) share one JAX persistent
 compilation cache in a temporary folder, so that a program compiled once (the twin's and a policy's, the same at
 every PR and seed) is not compiled again in the next process; a cache changes no result (the same executable).
@@ -26,7 +27,7 @@ from zmerge_jax.cli import main  # noqa: E402
 
 DURATION = "40"
 FIRST_SEED = "401"  # development SUMO seeds (docs/seeds.md): 5001 and up are for reported results
-PRS = (0.2, 0.6)
+PRS = (0.6,)
 TRAIN_STEPS = "200"  # two chunks of smoke.yaml's 100 steps: a checkpoint to score, not a learned policy
 FIGURES = ("speed_over_time.png", "space_time.png", "acceleration_profiles.png", "queue_length.png", "decision_time.png")
 pytestmark = pytest.mark.xdist_group("reproduce_quick")  # one worker runs the quick run once (make test: -n 2)
@@ -38,7 +39,7 @@ CACHE_SETTINGS = {"jax_compilation_cache_dir": None, "jax_persistent_cache_min_c
 def quick_args(out) -> list[str]:
     return ["reproduce", "--quick", "--out", str(out), "--config", str(DEFAULT_CONFIG), "--duration", DURATION,
             "--first-sumo-seed", FIRST_SEED, "--train-config", str(ROOT / "configs" / "smoke.yaml"),
-            "--train-steps", TRAIN_STEPS, "--no-progress"]
+            "--train-steps", TRAIN_STEPS, "--prs", ",".join(f"{pr:g}" for pr in PRS), "--no-progress"]
 
 
 def statuses(out) -> dict:
@@ -140,7 +141,7 @@ def test_the_report_of_finished_units_is_redrawn_without_running_a_unit(quick_ru
     shutil.copytree(quick_run["out"], out)
     for name in ["table.md", "results.json", *FIGURES]:
         (out / name).unlink()
-    old = next(p for p in (out / "units" / "sumo").iterdir() if p.name.startswith("keep-pr0.2-"))
+    old = next(p for p in (out / "units" / "sumo").iterdir() if p.name.startswith(f"keep-pr{PRS[0]:g}-"))
     record = json.loads((old / "unit.json").read_text())
     for key, _, _ in RAMP_DEMAND_METRICS:  # as a unit of code before the key existed would hold it
         del record["result"][key]
@@ -154,9 +155,8 @@ def test_the_report_of_finished_units_is_redrawn_without_running_a_unit(quick_ru
         assert (out / name).is_file(), name
     rows = table_rows((out / "table.md").read_text(), "## Reference policies on the same seeds")
     for _, column, _ in RAMP_DEMAND_METRICS:
-        assert rows[0][f"keep {column}"] == MISSING  # PR 20: the unit without the key
-        assert rows[1][f"keep {column}"] not in (MISSING, "n/a")  # PR 60
-        assert rows[0][f"rule {column}"] not in (MISSING, "n/a")
+        assert rows[0][f"keep {column}"] == MISSING  # the unit without the key
+        assert rows[0][f"rule {column}"] not in (MISSING, "n/a")  # the others as before
 
 
 def test_a_rerun_skips_every_unit(quick_run, capsys):

@@ -23,6 +23,8 @@ from zmerge_jax.rollout import scan_env_steps
 from zmerge_jax.v2x import OBS_DIM, RSU_SLICE, V2XChannel, rsu_numbers
 
 N = 32
+# one worker runs the module, so that each method's environment (the ``envs`` fixture) compiles once (make test: -n 2)
+pytestmark = pytest.mark.xdist_group("env_bundles")
 EPISODE = 50
 KEY = jax.random.PRNGKey(0)
 DT, V0 = 0.1, 32.0            # step length, desired speed (speed limit)

@@ -12,6 +12,8 @@ from zmerge_jax.simulator import Simulator
 
 LEN, V0 = 5.0, 32.0
 
+pytestmark = pytest.mark.xdist_group("krauss0")  # one worker compiles the module's fixtures once (make test: -n 2)
+
 
 def small_sim(*overrides):
     cfg = load_config(DEFAULT_CONFIG, [f"traffic.max_vehicles={SMALL_SLOTS}", "traffic.penetration_rate=0.0",

@@ -168,6 +168,9 @@ def test_buffer_stores_only_valid_rows_in_order_and_wraps():
         buffer_add(buf, rows(list(range(6))), jnp.ones(6, bool))
 
 
+TRAINER_GROUP = pytest.mark.xdist_group("smoke_trainer")  # one worker compiles the trainer's chunk once
+
+
 @pytest.fixture(scope="module")
 def smoke_trainer():
     from zmerge_jax.training.train import Trainer
@@ -176,6 +179,7 @@ def smoke_trainer():
     return Trainer(cfg)
 
 
+@TRAINER_GROUP
 def test_buffer_holds_one_transition_per_agent_step_and_never_links_two_vehicles(smoke_trainer):
     tr = smoke_trainer
     ts = tr.init(jax.random.PRNGKey(0))
@@ -192,6 +196,7 @@ def test_buffer_holds_one_transition_per_agent_step_and_never_links_two_vehicles
     assert np.all(np.abs(data.obs[:stored]).sum(1) > 0)
 
 
+@TRAINER_GROUP
 def test_jitted_train_step_and_update_trace_once(smoke_trainer):
     tr = smoke_trainer
     traces = {"step": 0, "update": 0}
@@ -215,6 +220,7 @@ def test_jitted_train_step_and_update_trace_once(smoke_trainer):
     assert traces == {"step": 1, "update": 1}
 
 
+@TRAINER_GROUP
 def test_update_before_add_learns_from_the_batches_drawn_before_the_step_and_acts_the_same(smoke_trainer):
     from zmerge_jax.config import replace
     from zmerge_jax.training.train import Trainer

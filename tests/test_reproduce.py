@@ -2,8 +2,8 @@
 
 One quick run (module fixture) serves every test that needs one. It is kept small: the four methods at one PR
 (``--prs 0.6``: each SUMO unit is a process of its own, started, compiled and scored, so every PR more costs a
-unit per method and reference policy; more than one PR is the same loop), one seed each, 40 s in SUMO and ``TRAIN_STEPS`` of smoke training, since what is checked is the pipeline, not a
-result. Its processes (this one, the interrupted run and every SUMO worker) share one JAX persistent
+unit per method and reference policy; more than one PR is the same loop), one seed each, 40 s in SUMO and
+``TRAIN_STEPS`` of smoke training, since what is checked is the pipeline, not a result. Its processes (this one, the interrupted run and every SUMO worker) share one JAX persistent
 compilation cache in a temporary folder, so that a program compiled once (the twin's and a policy's, the same at
 every PR and seed) is not compiled again in the next process; a cache changes no result (the same executable).
 """

@@ -24,6 +24,9 @@ import jax.numpy as jnp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from sim_throughput import machine, time_call  # noqa: E402
 
 from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.dynamics import lane_change, strategic  # noqa: E402
@@ -49,16 +52,6 @@ def no_advice(n: int):
 
     return dict(merge_advice=(strategic, merge), behind_changed_leader=(strategic, pairs),
                 slow_down_for_blocked=(strategic, pairs), no_pass_right_advice=(lane_change, no_pass))
-
-
-def best_us(fn, states, n_envs: int, repeat: int) -> float:
-    jax.block_until_ready(fn(states))  # compile
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(states))
-        best = min(best, time.perf_counter() - t0)
-    return best / n_envs * 1e6
 
 
 def main(argv=None):
@@ -89,7 +82,8 @@ def main(argv=None):
             fn = jax.jit(jax.vmap(lambda s: lane_change.lane_changes(
                 params, sim.layout, s.vehicles, s.sorted_keys, control, sim.driver_model, sim.accel_slots,
                 sim.no_pass_right)))
-            return best_us(fn, states, args.envs, args.repeat)
+            best_s, _ = time_call(fn, states, repeat=args.repeat)  # compiled and warmed first
+            return best_s / args.envs * 1e6
         finally:
             for name, (module, _) in stand_ins.items():
                 setattr(module, name, originals[name])
@@ -99,8 +93,8 @@ def main(argv=None):
         for name, left_out in variants.items():
             times[name].append(run_variant(left_out))
     if args.json:
-        print(json.dumps(dict(benchmark="lane_change_pieces", date=time.strftime("%Y-%m-%d"), envs=args.envs,
-                              us_per_env_step=times), indent=2))
+        print(json.dumps(dict(benchmark="lane_change_pieces", date=time.strftime("%Y-%m-%d"), machine=machine(),
+                              jax=jax.__version__, envs=args.envs, us_per_env_step=times), indent=2))
         return
     print(f"lane_changes alone, {args.envs} envs, us per env-step (best of {args.repeat}; {args.rounds} rounds):")
     for name, row in times.items():

@@ -57,11 +57,12 @@ def table_rows(table: str, heading: str) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def compilation_cache(tmp_path_factory):
-    """One persistent compilation cache for this module's processes: in this one through ``jax.config``, in the
-    ones it starts (which inherit the environment) through the ``JAX_*`` variables; both put back after."""
+    """One persistent compilation cache for this module's processes (the test run's, tests/conftest.py, where
+    there is one), every program cached: in this one through ``jax.config``, in the ones it starts (which
+    inherit the environment) through the ``JAX_*`` variables; both put back after."""
     from jax.experimental.compilation_cache import compilation_cache
 
-    folder = str(tmp_path_factory.mktemp("jax_cache"))
+    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(tmp_path_factory.mktemp("jax_cache"))  # conftest's
     settings = {k: folder if v is None else v for k, v in CACHE_SETTINGS.items()}
     before = {k: getattr(jax.config, k) for k in settings}
     with pytest.MonkeyPatch.context() as mp:

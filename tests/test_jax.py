@@ -3,6 +3,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from zmerge_jax.dynamics.neighbours import KeyLayout, find_neighbours, sort_keys
 from zmerge_jax.rollout import scan_steps
@@ -74,6 +75,20 @@ def test_neighbours_match_brute_force():
                     assert int(foll.slot[i]) == exp_foll
 
 
+@pytest.mark.parametrize("n", [5, 31, 48, 100, 128, 200])
+def test_count_at_most_is_searchsorted_right(n):
+    """neighbours.count_at_most (splitter comparisons, then binary steps) equals searchsorted(side="right") for
+    slot counts below, at and above a multiple of its block, with ties, INACTIVE keys and queries off both ends."""
+    from zmerge_jax.dynamics.neighbours import INACTIVE_KEY, count_at_most
+    rng = np.random.default_rng(n)
+    keys = np.sort(np.concatenate([rng.integers(0, 50, n - n // 4), np.full(n // 4, INACTIVE_KEY)])).astype(np.int32)
+    queries = np.concatenate([np.arange(-2, 53), [INACTIVE_KEY - 1, INACTIVE_KEY], keys]).astype(np.int32)
+    got = jax.jit(lambda k, q: count_at_most(k, q))(jnp.asarray(keys), jnp.asarray(queries))
+    np.testing.assert_array_equal(got, np.searchsorted(keys, queries, side="right"))
+    scalar = jax.jit(lambda k, q: count_at_most(k, q))(jnp.asarray(keys), jnp.asarray(queries[3]))
+    assert int(scalar) == int(np.searchsorted(keys, queries[3], side="right"))
+
+
 def test_unrolled_threefry_gives_the_same_bits():
     """zmerge_jax._cpu_rng swaps the CPU lowering of Threefry for the fused one: the bits must not change."""
     from zmerge_jax import _cpu_rng
@@ -108,6 +123,19 @@ def test_unrolled_threefry_is_guarded_by_jax_version():
         mp.setenv(_cpu_rng.OPT_OUT_ENV, "1")
         mp.setattr(jax, "__version__", "0.10.2")
         assert not _cpu_rng.use_unrolled_threefry_on_cpu()
+
+
+def test_argmax_first_equals_argmax_with_ties_and_all_minus_inf():
+    """dynamics.gather.argmax_first is jnp.argmax (first of tied maxima; 0 where all are -inf), under vmap too."""
+    from zmerge_jax.dynamics.gather import argmax_first
+    rng = np.random.default_rng(2)
+    vals = rng.integers(0, 4, (6, 16)).astype(np.float32)  # small integers: many ties
+    vals[1] = -np.inf
+    vals[2, ::3] = -np.inf
+    vals[3, 5:] = vals[3, 5]  # a run of equal maxima after the start
+    got = jax.jit(jax.vmap(argmax_first))(jnp.asarray(vals))
+    np.testing.assert_array_equal(got, np.argmax(vals, axis=-1))
+    assert got.dtype == jnp.int32 and int(got[1]) == 0
 
 
 def test_flat_gathers_and_scatters_equal_plain_indexing_under_vmap():

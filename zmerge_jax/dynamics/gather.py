@@ -78,6 +78,15 @@ scatter_min = _scatter("min")
 scatter_max = _scatter("max")
 
 
+def argmax_first(values):
+    """``jnp.argmax(values)`` of a 1-D array (the first index of the largest value; 0 if all are -inf), as two
+    plain reductions: XLA's CPU backend runs the (value, index) pair reduction of ``argmax`` as a scalar loop,
+    several times slower than a max and a min (BENCHMARKS.md 2026-12-21, session 17). No NaN expected."""
+    n = values.shape[0]
+    best = jnp.max(values)
+    return jnp.min(jnp.where(values == best, jnp.arange(n, dtype=jnp.int32), n)).astype(jnp.int32)
+
+
 def materialize(values):
     """``values`` unchanged, computed once: an identity scatter, which XLA's CPU backend does not fuse.
 

@@ -68,11 +68,25 @@ class Neighbour(NamedTuple):
     exists: jax.Array  # (Q,) bool
 
 
+SPLITTERS = 32  # keys compared with every query at once before the binary steps of ``count_at_most``
+
+
 def count_at_most(sorted_keys, query):
-    """Number of ``sorted_keys`` <= ``query`` (``jnp.searchsorted(..., side="right")``), by a branchless binary search."""
+    """Number of ``sorted_keys`` <= ``query`` (``jnp.searchsorted(..., side="right")``).
+
+    First the query is compared with about ``SPLITTERS`` evenly spaced keys, the last of each block of ``block``
+    (a power of two) keys: since the keys are sorted, the count of those at most the query, times ``block``, is
+    the count to within one block. A branchless binary search of ``block / 2, ..., 1`` finishes it. The
+    comparisons are one elementwise pass (every key a scalar per environment), where each binary step is a
+    gather of its own; on the CPU at 128 slots (``block`` 4: 32 comparisons, 2 steps) it is about 2.5x faster than
+    the 8-step search over all keys (BENCHMARKS.md 2026-12-21, session 17), with the same counts."""
     n = sorted_keys.shape[-1]
+    block = 1 << max(0, (n // SPLITTERS).bit_length() - 1)
     pos = jnp.zeros(jnp.shape(query), jnp.int32)
-    step = 1 << (n.bit_length() - 1)  # the largest power of two <= n; the steps sum to at least n
+    for j in range(n // block):  # static: the last key of each whole block
+        pos = pos + (sorted_keys[(j + 1) * block - 1] <= query).astype(jnp.int32)
+    pos = pos * block  # the count is in [pos, pos + block - 1], or in [pos, n] past the last whole block
+    step = block >> 1  # the steps sum to block - 1
     while step:
         cand = jnp.minimum(pos + step, n)
         pos = jnp.where(take(sorted_keys, cand - 1) <= query, cand, pos)

@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm
-from zmerge_jax.dynamics.gather import scatter_min, take
+from zmerge_jax.dynamics.gather import argmax_first, scatter_min, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, count_at_most
 from zmerge_jax.types import DriverParams, SimParams, VehicleState
 
@@ -310,7 +310,7 @@ def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, bloc
     n = veh.x.shape[-1]
     x, v, min_gap, free = take(veh.x, q), take(veh.v, q), take(veh.min_gap, q), take(free, q)
     slow = q_valid & take(veh.active, q) & (take(veh.lane, q) == 1) & (x > road.merge_start) & (v < d.decel * dt)
-    first = jnp.argmax(jnp.where(blocked, veh.x, -jnp.inf))
+    first = argmax_first(jnp.where(blocked, veh.x, -jnp.inf))
     rl, rl_exists = jnp.maximum(take(right_lead.slot, q), 0), take(right_lead.exists, q)
     candidates = ((take(blocked, rl) & rl_exists, rl), (jnp.any(blocked) & (veh.x[first] > x), jnp.broadcast_to(first, q.shape)))
     advice = jnp.full(q.shape, jnp.inf)

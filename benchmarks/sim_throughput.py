@@ -57,11 +57,8 @@ def reference_kernel(sim: Simulator, params, num_steps: int):
             lead_key = keys[jnp.clip(pos, 0, sim.num_slots - 1)]
             has_lead = veh.active & (pos < sim.num_slots) & (layout.lane(lead_key) == veh.lane)
             li = layout.slot(lead_key)
-            # The free term as a float power, as in every earlier release (idm.free_term has since become
-            # faster at delta 4; the reference must not).
-            free = (veh.v / jnp.maximum(v0, idm.NUMERICAL_EPS)) ** d.delta
             v_safe = idm.follow_speed(d, veh.v, veh.x[li] - d.length - veh.x, veh.v[li], has_lead, v0,
-                                      veh.min_gap, dt, free)
+                                      veh.min_gap, dt)
             v_next = idm.finalize_speed(d, veh.v, v_safe, v0, dt)
             # keep the road filled: wrap positions so the active count stays that of the input states
             x = jnp.where(veh.active, jnp.mod(veh.x + v_next * dt, params.road.accel_lane_end), veh.x)

@@ -23,18 +23,9 @@ def secure_gap(p: DriverParams, v, v_leader):
     return jnp.maximum(0.0, v * p.tau + v * (v - v_leader) / (2.0 * jnp.sqrt(p.accel * p.decel)))
 
 
-FAST_DELTA = 4.0  # SUMO's default IDM exponent: (v / v0)^4 as two squarings
-
-
 def free_term(p: DriverParams, v, v0):
-    """(v / v0)^delta: the free-road part of IDM, the same for every leader a vehicle looks at.
-
-    XLA's CPU backend computes a float power by a scalar library call per element, the costliest single
-    operation of a simulator step; at ``delta = FAST_DELTA`` it is ``(r r)(r r)`` instead (within 1.5 ulp of
-    the power), other exponents ``exp(delta log r)`` (within about 20 ulp), both vectorised (BENCHMARKS.md
-    2026-12-21, session 17). ``delta`` > 0 (config), so ``r = 0`` gives 0 either way."""
-    r = v / jnp.maximum(v0, NUMERICAL_EPS)
-    return jnp.where(p.delta == FAST_DELTA, (r * r) * (r * r), jnp.exp(p.delta * jnp.log(r)))
+    """(v / v0)^delta: the free-road part of IDM, the same for every leader a vehicle looks at."""
+    return (v / jnp.maximum(v0, NUMERICAL_EPS)) ** p.delta
 
 
 def idm_acceleration(p: DriverParams, v, gap, v_leader, v0, s0, free=None):

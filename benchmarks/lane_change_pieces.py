@@ -26,12 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from sim_throughput import machine, time_call  # noqa: E402
+from sim_throughput import machine, require_positive, time_call, warmed_roads  # noqa: E402
 
-from zmerge_jax.config import load_config  # noqa: E402
 from zmerge_jax.dynamics import lane_change, strategic  # noqa: E402
-from zmerge_jax.rollout import ChunkedRollout  # noqa: E402
-from zmerge_jax.simulator import Simulator  # noqa: E402
 from zmerge_jax.types import VehicleControl  # noqa: E402
 
 PIECES = ("merge_advice", "behind_changed_leader", "slow_down_for_blocked", "no_pass_right_advice")
@@ -63,13 +60,8 @@ def main(argv=None):
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    for name in ("envs", "warmup", "rounds", "repeat"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
-
-    sim, params = Simulator.from_config(load_config(args.config))
-    warm = ChunkedRollout(sim, params, args.envs, args.warmup)
-    states, _, _ = warm.run_chunk(warm.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    require_positive(parser, args, "envs", "warmup", "rounds", "repeat")
+    sim, params, states = warmed_roads(args.config, args.envs, args.warmup)
     control = VehicleControl.none(sim.num_slots)
     stand_ins = no_advice(sim.num_slots)
     originals = {name: getattr(module, name) for name, (module, _) in stand_ins.items()}

@@ -83,6 +83,22 @@ def time_call(fn, *args, repeat=3):
     return best, out
 
 
+def require_positive(parser: argparse.ArgumentParser, args, *names: str) -> None:
+    """A clear error for each of ``names`` (``--name`` options) below 1."""
+    for name in names:
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
+
+
+def warmed_roads(config: str, num_envs: int, warmup: int):
+    """(sim, params, states): ``num_envs`` default-demand roads of ``config`` (HV as configured) after ``warmup``
+    steps from empty, the states the stage benchmarks time on."""
+    sim, params = Simulator.from_config(load_config(config))
+    warm = ChunkedRollout(sim, params, num_envs, warmup)
+    states, _, _ = warm.run_chunk(warm.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    return sim, params, states
+
+
 def profile_stages(sim: Simulator, params, states):
     """Seconds per environment-step of each stage, each jitted and vmapped alone on the same states."""
     from zmerge_jax.dynamics.insertion import insert_arrivals

@@ -26,11 +26,11 @@ import jax
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from zmerge_jax.config import load_config  # noqa: E402
+from sim_throughput import require_positive, warmed_roads  # noqa: E402
+
 from zmerge_jax.dynamics import lane_change  # noqa: E402
-from zmerge_jax.rollout import ChunkedRollout  # noqa: E402
-from zmerge_jax.simulator import Simulator  # noqa: E402
 from zmerge_jax.types import VehicleControl  # noqa: E402
 
 TOP_FUNCTION = {"step": "Simulator.step", "lane_changes": "lane_changes"}
@@ -84,13 +84,8 @@ def main(argv=None):
     parser.add_argument("--calls", type=int, default=10, help="calls traced")
     parser.add_argument("--top", type=int, default=25, help="lines and thunks listed")
     args = parser.parse_args(argv)
-    for name in ("envs", "warmup", "calls", "top"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
-
-    sim, params = Simulator.from_config(load_config(args.config))
-    warm = ChunkedRollout(sim, params, args.envs, args.warmup)
-    states, _, _ = warm.run_chunk(warm.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    require_positive(parser, args, "envs", "warmup", "calls", "top")
+    sim, params, states = warmed_roads(args.config, args.envs, args.warmup)
     keys = jax.random.split(jax.random.PRNGKey(3), args.envs)
     control = VehicleControl.none(sim.num_slots)
     if args.stage == "step":

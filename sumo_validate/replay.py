@@ -214,7 +214,7 @@ def onestep(cfg: Config, traj, every: int = 10, steps: int | None = None, top: i
         lc = lane_changes(params, sim.layout, veh, sort_keys(sim.layout, veh.active, veh.lane, veh.x), ctrl,
                           sim.driver_model, sim.accel_slots, sim.no_pass_right)
         return s.replace(vehicles=veh.replace(lc_advice=lc.lc_advice, lookahead_speed=lc.lookahead_speed,
-                                              merge_blocked=lc.merge_blocked))
+                                              merge_blocked=lc.merge_blocked, coop_blocked=lc.coop_blocked))
 
     step = jax.jit(jax.vmap(lambda s: sim.step(jax.random.PRNGKey(0), advised(s), params, ctrl)[0]))
     st = jax.tree_util.tree_map(lambda *z: jnp.stack(z), *now)

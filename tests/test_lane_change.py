@@ -372,3 +372,38 @@ def test_an_own_advice_below_vmin_does_not_hide_the_other(small, quiet_params):
                                     quiet_params.road.accel_lane_end - veh.x, lead, foll, lead_ok, foll_ok, v0, free)
     own = strategic.collect(n, (advice.dest, advice.value))
     assert float(own[0]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_patch_speed_slows_a_blocked_cooperative_change_by_half_the_step_braking(quiet_params):
+    # LC2013 _patchSpeed with no usable advice: a cooperative change blocked by the target lane's leader takes
+    # (vMin + vWanted) / 2; SUMO does so to 2 mm/s in the replayed traffic of docs/sim2sim.md 6.11
+    from zmerge_jax.dynamics import strategic
+
+    d, dt = quiet_params.driver, quiet_params.sim.step_length
+    v, wanted = jnp.full((3,), 20.0), jnp.full((3,), 20.2)
+    coop = jnp.array([True, False, True])
+    advice = jnp.array([jnp.inf, jnp.inf, 20.0])          # the third has a usable advice: that one wins
+    out = strategic.patch_speed(d, wanted, advice, v, coop, dt)
+    assert float(out[0]) == pytest.approx((20.0 - float(d.decel) * dt + 20.2) / 2)
+    assert float(out[1]) == pytest.approx(20.2)
+    weight = float(jnp.clip(jnp.where(d.lc_cooperative_speed < 0, d.lc_cooperative, d.lc_cooperative_speed), 0, 1))
+    assert float(out[2]) == pytest.approx(weight * 20.0 + (1 - weight) * 20.2)
+
+
+@pytest.mark.parametrize("lane2_x, flagged", [(282.0, True), (400.0, False)])
+def test_a_blocking_follower_whose_left_change_is_blocked_by_the_leader_is_flagged(small, quiet_params, lane2_x,
+                                                                                   flagged):
+    # An urgent merger near the dead end asks its lane-1 follower to make room; that follower wants to move to lane 2
+    # (cooperative) and, with a lane-2 vehicle beside it, is blocked by that lane's leader: coop_blocked. With lane 2
+    # free it changes instead, and neither the merger (a strategic change) nor the lane-2 vehicle is flagged.
+    from zmerge_jax.dynamics.lane_change import lane_changes
+
+    sim, _, _ = small
+    end = float(quiet_params.road.accel_lane_end)
+    state = sim.state_from_arrays(quiet_params, [end - 10.0, end - 20.0, lane2_x], [5.0, 10.0, 10.0], [0, 1, 2])
+    veh = state.vehicles
+    lc = lane_changes(quiet_params, sim.layout, veh, sort_keys(sim.layout, veh.active, veh.lane, veh.x),
+                      VehicleControl.none(sim.num_slots), sim.driver_model, sim.accel_slots, sim.no_pass_right)
+    assert bool(lc.coop_blocked[1]) == flagged
+    assert int(lc.direction[1]) == (0 if flagged else 1)
+    assert not bool(lc.coop_blocked[0]) and not bool(lc.coop_blocked[2])

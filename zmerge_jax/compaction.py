@@ -71,7 +71,8 @@ def empty_after_step(veh: VehicleState) -> VehicleState:
     """What a step leaves in slots that are empty before and after it (``Simulator.step``)."""
     z = jnp.zeros_like(veh.v)
     return veh.replace(v=z, accel=z, speed_gain_left=z, speed_gain_right=z, keep_right=z,
-                       merge_blocked=jnp.zeros_like(veh.merge_blocked), lookahead_speed=z, lc_advice=z + jnp.inf)
+                       merge_blocked=jnp.zeros_like(veh.merge_blocked), lookahead_speed=z, lc_advice=z + jnp.inf,
+                       coop_blocked=jnp.zeros_like(veh.coop_blocked))
 
 
 def state_unview(base: VehicleState, part: SimState) -> SimState:

@@ -73,7 +73,7 @@ class Simulator:
         veh = VehicleState(active=zb, vehicle_id=zi - 1, x=zf, v=zf, accel=zf, lane=zi, is_av=zb, from_ramp=zb,
                            min_gap=zf + params.driver.min_gap, speed_gain_left=zf, speed_gain_right=zf,
                            keep_right=zf, merge_blocked=zb, lookahead_speed=zf,
-                           lc_advice=zf + jnp.inf, stopped=zb, lane_changes=zi, depart_step=zi)
+                           lc_advice=zf + jnp.inf, coop_blocked=zb, stopped=zb, lane_changes=zi, depart_step=zi)
         z = jnp.zeros((), jnp.int32)
         counters = Counters(**{name: z for name in Counters.__dataclass_fields__})
         return SimState(vehicles=veh, sorted_keys=jnp.full((n,), INACTIVE_KEY, jnp.int32),  # = the sort of an empty road
@@ -166,7 +166,7 @@ class Simulator:
         else:
             v_next = idm.finalize_speed(d_own, v, v_safe, v0, dt)
         # LC2013 speed advice of the last lane-change phase (mergers and their neighbours; dynamics/strategic.py)
-        v_next = strategic.patch_speed(d, v_next, veh.lc_advice)
+        v_next = strategic.patch_speed(d, v_next, veh.lc_advice, v, veh.coop_blocked, dt)
         v_next = jnp.where(control.speed_mask, jnp.maximum(control.speed, 0.0), v_next)
         return jnp.where(veh.active, v_next, 0.0), lead, foll
 
@@ -220,7 +220,7 @@ class Simulator:
         new_lane = veh.lane + lc.direction
         veh = veh.replace(lane=new_lane, speed_gain_left=lc.speed_gain_left, speed_gain_right=lc.speed_gain_right,
                           keep_right=lc.keep_right, merge_blocked=lc.merge_blocked,
-                          lookahead_speed=lc.lookahead_speed, lc_advice=lc.lc_advice,
+                          lookahead_speed=lc.lookahead_speed, lc_advice=lc.lc_advice, coop_blocked=lc.coop_blocked,
                           lane_changes=veh.lane_changes + (lc.direction != 0))
 
         # 3. Insertion of new arrivals (Poisson per lane, backlog, as fast as safe).

@@ -159,6 +159,7 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
         from_ramp=put(veh.from_ramp, lanes == 0), min_gap=put(veh.min_gap, d.min_gap),
         speed_gain_left=put(veh.speed_gain_left, 0.0), speed_gain_right=put(veh.speed_gain_right, 0.0),
         keep_right=put(veh.keep_right, 0.0), merge_blocked=put(veh.merge_blocked, False),
+        coop_blocked=put(veh.coop_blocked, False),
         stopped=put(veh.stopped, False), lane_changes=put(veh.lane_changes, 0), depart_step=put(veh.depart_step, step),
     )
     inserted = put(jnp.zeros((n,), bool), True)

@@ -61,6 +61,7 @@ class LaneChangeResult(NamedTuple):
     merge_blocked: jax.Array     # (N,) bool
     lookahead_speed: jax.Array   # (N,)
     lc_advice: jax.Array         # (N,) speed advice for the next step (inf: none)
+    coop_blocked: jax.Array      # (N,) bool, a cooperative change left blocked by that lane's leader
 
 
 def _take(values, nb: Neighbour, fill):
@@ -278,5 +279,7 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
         merge_blocked=blocked,
         lookahead_speed=jnp.where(changed | ~veh.active, zero, lookahead),
         lc_advice=jnp.where(changed | ~veh.active, jnp.inf, lc_advice),
+        # LC2013 _patchSpeed: a cooperative change blocked by the target lane's leader (docs/sim2sim.md 6.11)
+        coop_blocked=hv & help_left & ~strategic_go & ~lead_ok_l & ~changed,
     )
 

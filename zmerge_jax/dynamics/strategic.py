@@ -328,8 +328,13 @@ def collect(n: int, *pieces) -> jax.Array:
     return scatter_min(jnp.full((n,), jnp.inf, value.dtype), dest, value)
 
 
-def patch_speed(d: DriverParams, v_next, advice):
+def patch_speed(d: DriverParams, v_next, advice, v, coop_blocked, dt):
     """LC2013 ``_patchSpeed``: the lowest usable advice at or below ``v_next`` (vMax), blended by the
-    cooperative-speed weight; ``v_next`` where there is none."""
+    cooperative-speed weight; where there is none, a vehicle whose cooperative change was blocked by the target
+    lane's leader (``coop_blocked``) takes ``(vMin + v_next) / 2`` (SUMO: "only minor adjustments in speed";
+    docs/sim2sim.md 6.11), every other ``v_next``. (SUMO's other blocked-change terms, ``(vMax + vWanted) / 2``
+    for a strategic change and for a cooperative one blocked by the follower, are ``v_next`` here: IDM wants vMax.)"""
     weight = jnp.clip(jnp.where(d.lc_cooperative_speed < 0, d.lc_cooperative, d.lc_cooperative_speed), 0.0, 1.0)
-    return jnp.where(advice <= v_next, weight * advice + (1.0 - weight) * v_next, v_next)
+    advised = advice <= v_next
+    blocked = jnp.where(coop_blocked, 0.5 * (min_next_speed(d, v, dt) + v_next), v_next)
+    return jnp.where(advised, weight * advice + (1.0 - weight) * v_next, blocked)

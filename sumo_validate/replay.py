@@ -136,18 +136,22 @@ def summary(rows: list) -> dict:
 # --------------------------------------------------------------------------------------------------
 def lookahead_history(v: np.ndarray, lane: np.ndarray, active: np.ndarray, dt: float) -> np.ndarray:
     """(T, K) LC2013's look-ahead speed of every column after each step (``strategic.update_lookahead``, reset to
-    0 by a lane change), rebuilt from recorded speeds."""
-    from zmerge_jax.dynamics.strategic import LOOK_AHEAD_SPEED_MEMORY
+    0 by a lane change, as ``lane_change.lane_changes`` keeps it), rebuilt from recorded speeds."""
+    import jax
+    import jax.numpy as jnp
 
-    memory = 1.0 - (1.0 - LOOK_AHEAD_SPEED_MEMORY) * dt
-    out = np.zeros(v.shape, np.float64)
-    la = np.zeros(v.shape[1])
-    for t in range(len(v)):
-        changed = np.zeros(v.shape[1], bool) if t == 0 else active[t - 1] & (lane[t] != lane[t - 1])
-        la = np.where(~active[t] | changed, 0.0, la)
-        la = np.where(v[t] > la, v[t], np.maximum(0.0, memory * la + (1.0 - memory) * v[t]))
-        out[t] = np.where(active[t], la, 0.0)
-    return out
+    from zmerge_jax.dynamics.strategic import update_lookahead
+
+    def step(la, rec):
+        v_t, changed, active_t = rec
+        la = update_lookahead(jnp.where(active_t & ~changed, la, 0.0), v_t, dt)
+        return la, jnp.where(active_t, la, 0.0)
+
+    changed = np.zeros(lane.shape, bool)
+    changed[1:] = active[:-1] & (lane[1:] != lane[:-1])
+    _, out = jax.lax.scan(step, jnp.zeros(v.shape[1], jnp.float32),
+                          (jnp.asarray(v, jnp.float32), jnp.asarray(changed), jnp.asarray(active, bool)))
+    return np.asarray(out)
 
 
 def zone(cfg: Config, lane: int, x: float) -> str:

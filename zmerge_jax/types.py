@@ -193,7 +193,7 @@ class VehicleState:
     lookahead_speed: jax.Array   # (N,) m/s, LC2013's look-ahead speed (``dynamics/strategic.py``)
     lc_advice: jax.Array         # (N,) m/s, LC2013 speed advice for the next step (inf: none; ``strategic.py``)
     coop_blocked: jax.Array      # (N,) bool, a cooperative change left blocked by that lane's leader last step
-                                 # (LC2013 ``_patchSpeed`` slows it next step; ``strategic.blocked_change_speed``)
+                                 # (LC2013 ``_patchSpeed`` slows it next step; ``strategic.patch_speed``)
     stopped: jax.Array           # (N,) bool, a ramp vehicle that stopped on the acceleration lane
     lane_changes: jax.Array      # (N,) int32, lane changes so far
     depart_step: jax.Array       # (N,) int32, step of insertion

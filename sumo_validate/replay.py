@@ -134,23 +134,28 @@ def summary(rows: list) -> dict:
 
 
 # --------------------------------------------------------------------------------------------------
-def lookahead_history(v: np.ndarray, lane: np.ndarray, active: np.ndarray, dt: float) -> np.ndarray:
-    """(T, K) LC2013's look-ahead speed of every column after each step (``strategic.update_lookahead``, reset to
-    0 by a lane change, as ``lane_change.lane_changes`` keeps it), rebuilt from recorded speeds."""
+def lookahead_history(cfg: Config, traj) -> np.ndarray:
+    """(T, K) LC2013's look-ahead speed of every column of ``traj`` after each step (``strategic.update_lookahead``:
+    0 on the on-ramp, reset to 0 by a lane change, as ``lane_change.lane_changes`` keeps it), rebuilt from its
+    recorded speeds."""
     import jax
     import jax.numpy as jnp
 
-    from zmerge_jax.dynamics.strategic import update_lookahead
+    from zmerge_jax.dynamics.strategic import on_ramp, update_lookahead
+
+    v, lane, x, active = (np.asarray(getattr(traj, k)) for k in ("v", "lane", "x", "active"))
+    dt = cfg.sim.step_length
 
     def step(la, rec):
-        v_t, changed, active_t = rec
-        la = update_lookahead(jnp.where(active_t & ~changed, la, 0.0), v_t, dt)
+        v_t, changed, active_t, ramp_t = rec
+        la = update_lookahead(jnp.where(active_t & ~changed, la, 0.0), v_t, dt, ramp_t)
         return la, jnp.where(active_t, la, 0.0)
 
     changed = np.zeros(lane.shape, bool)
     changed[1:] = active[:-1] & (lane[1:] != lane[:-1])
     _, out = jax.lax.scan(step, jnp.zeros(v.shape[1], jnp.float32),
-                          (jnp.asarray(v, jnp.float32), jnp.asarray(changed), jnp.asarray(active, bool)))
+                          (jnp.asarray(v, jnp.float32), jnp.asarray(changed), jnp.asarray(active, bool),
+                           jnp.asarray(on_ramp(cfg.road, lane, x))))
     return np.asarray(out)
 
 
@@ -185,8 +190,7 @@ def onestep(cfg: Config, traj, every: int = 10, steps: int | None = None, top: i
     sumo, ids, _ = sumo_replay(cfg, traj, steps, probe)
     col = {vid: i for i, vid in enumerate(ids)}
     first_lane = {a[0]: a[3] for k, arr in arrivals(traj).items() for a in arr}
-    la_hist = lookahead_history(np.asarray(sumo.v, np.float64), np.asarray(sumo.lane), np.asarray(sumo.active),
-                                cfg.sim.step_length)
+    la_hist = lookahead_history(cfg, sumo)
     if sim is None:
         sim, params = Simulator.from_config(quiet(cfg))
     n = sim.num_slots

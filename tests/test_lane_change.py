@@ -390,20 +390,27 @@ def test_patch_speed_slows_a_blocked_cooperative_change_by_half_the_step_braking
     assert float(out[2]) == pytest.approx(weight * 20.0 + (1 - weight) * 20.2)
 
 
-@pytest.mark.parametrize("lane2_x, flagged", [(282.0, True), (400.0, False)])
-def test_a_blocking_follower_whose_left_change_is_blocked_by_the_leader_is_flagged(small, quiet_params, lane2_x,
-                                                                                   flagged):
-    # An urgent merger near the dead end asks its lane-1 follower to make room; that follower wants to move to lane 2
-    # (cooperative) and, with a lane-2 vehicle beside it, is blocked by that lane's leader: coop_blocked. With lane 2
-    # free it changes instead, and neither the merger (a strategic change) nor the lane-2 vehicle is flagged.
+@pytest.mark.parametrize("merger_x, follower_x, lane2_x, flagged, helps", [
+    (207.0, 197.0, 199.0, True, False),    # before the merging point, lane 2 beside: blocked by its leader, flagged
+    (207.0, 197.0, 400.0, False, True),    # lane 2 free: it changes instead
+    (290.0, 280.0, 282.0, False, False),   # beside the acceleration lane: SUMO's strategic "stay" right comes first
+])
+def test_a_blocking_follower_whose_left_change_is_blocked_by_the_leader_is_flagged(small, quiet_params, merger_x,
+                                                                                   follower_x, lane2_x, flagged,
+                                                                                   helps):
+    # An urgent merger asks its lane-1 follower to make room; that follower wants to move to lane 2 (cooperative)
+    # and, with a lane-2 vehicle beside it, is blocked by that lane's leader: coop_blocked, where LC2013's
+    # _patchSpeed takes (vMin + vWanted) / 2. With lane 2 free it changes instead. Beside the acceleration lane
+    # SUMO's check of the right lane (a dead end) returns a strategic stay, and _patchSpeed's strategic branch
+    # (vWanted) comes first, so no flag there (docs/sim2sim.md 6.12). Neither the merger (a strategic change)
+    # nor the lane-2 vehicle is ever flagged.
     from zmerge_jax.dynamics.lane_change import lane_changes
 
     sim, _, _ = small
-    end = float(quiet_params.road.accel_lane_end)
-    state = sim.state_from_arrays(quiet_params, [end - 10.0, end - 20.0, lane2_x], [5.0, 10.0, 10.0], [0, 1, 2])
+    state = sim.state_from_arrays(quiet_params, [merger_x, follower_x, lane2_x], [5.0, 10.0, 10.0], [0, 1, 2])
     veh = state.vehicles
     lc = lane_changes(quiet_params, sim.layout, veh, sort_keys(sim.layout, veh.active, veh.lane, veh.x),
                       VehicleControl.none(sim.num_slots), sim.driver_model, sim.accel_slots, sim.no_pass_right)
     assert bool(lc.coop_blocked[1]) == flagged
-    assert int(lc.direction[1]) == (0 if flagged else 1)
+    assert int(lc.direction[1]) == (1 if helps else 0)
     assert not bool(lc.coop_blocked[0]) and not bool(lc.coop_blocked[2])

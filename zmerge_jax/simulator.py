@@ -20,7 +20,7 @@ from zmerge_jax.dynamics.gather import take
 from zmerge_jax.dynamics.insertion import insert_arrivals
 from zmerge_jax.dynamics.lane_change import lane_changes
 from zmerge_jax.dynamics.neighbours import (INACTIVE_KEY, KeyLayout, Neighbour, compact, lane_neighbours,
-                                            own_lane_neighbours, restrict, sort_keys)
+                                            next_edge_leaders, own_lane_neighbours, restrict, sort_keys)
 from zmerge_jax.road import lanes_adjacent
 from zmerge_jax.types import Counters, SimParams, SimState, StepEvents, VehicleControl, VehicleState, make_params
 
@@ -147,7 +147,20 @@ class Simulator:
                 return krauss.follow_speed(d_own, v_ego, gap, v_leader, has_leader, s0, dt)
             return idm.follow_speed(d_own, v_ego, gap, v_leader, has_leader, v0, s0, dt, free_ego)
 
-        v_follow = follow_speed(v, gap_to(lead), speed_of(lead), lead.exists, veh.min_gap, free)
+        # SUMO's leader on the ramp includes a merger that changed lanes with its rear still on the ramp: the new
+        # lane has no predecessor there, so SUMO keeps it on the ramp lane (``enterLaneAtLaneChange``) until its
+        # rear leaves it (docs/sim2sim.md 6.12)
+        straddles = (veh.active & veh.from_ramp & (lane >= 1) & (x >= road.merge_start)
+                     & (x - d.length < road.merge_start))
+        p_slot = jnp.argmin(jnp.where(straddles, x, jnp.inf)).astype(jnp.int32)
+        behind = (lane == 0) & (x < road.merge_start) & take(straddles, p_slot)
+        nearer = behind & (~lead.exists | (take(x, p_slot) < take(x, jnp.maximum(lead.slot, 0))))
+        car_lead = Neighbour(jnp.where(nearer, p_slot, lead.slot), lead.exists | nearer)
+        v_follow = follow_speed(v, gap_to(car_lead), speed_of(car_lead), car_lead.exists, veh.min_gap, free)
+        # and the last vehicle on the next edge of its lane (SUMO's planMove looks that far at any speed)
+        lead_next = next_edge_leaders(layout, sorted_keys, lane, x, (road.merge_start, road.accel_lane_end))
+        v_follow = jnp.minimum(v_follow, jnp.where(
+            lead_next.exists, follow_speed(v, gap_to(lead_next), speed_of(lead_next), True, veh.min_gap, free), jnp.inf))
         lane_end = road.accel_lane_end - x
         v_stop = jnp.where(lane == 0, krauss.stop_speed(d_own, v, lane_end, dt) if use_krauss
                            else idm.stop_speed(d_own, v, lane_end, v0, dt, free), jnp.inf)

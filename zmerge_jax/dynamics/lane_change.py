@@ -171,7 +171,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     hv = ~control.lane_change_mask
     on_accel_lane = veh.active & (lane == 0) & (x >= road.merge_start)
     strategic_left = on_accel_lane & left_adj
-    lookahead = jnp.where(veh.active, strategic.update_lookahead(veh.lookahead_speed, veh.v, dt), 0.0)
+    lookahead = jnp.where(veh.active, strategic.update_lookahead(veh.lookahead_speed, veh.v, dt,
+                                                                  strategic.on_ramp(road, lane, x)), 0.0)
     urgent, remaining, left_space = strategic.urgency(params, veh, lookahead, strategic_left & hv)
     lead_ok_l, foll_ok_l = gap_tests(params, veh, l_lead, l_foll, model)
     n = veh.x.shape[-1]
@@ -280,6 +281,8 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
         lookahead_speed=jnp.where(changed | ~veh.active, zero, lookahead),
         lc_advice=jnp.where(changed | ~veh.active, jnp.inf, lc_advice),
         # LC2013 _patchSpeed: a cooperative change blocked by the target lane's leader (docs/sim2sim.md 6.11)
-        coop_blocked=hv & help_left & ~strategic_go & ~lead_ok_l & ~changed,
+        # not beside the acceleration lane: there SUMO's check of the right (a dead end) returns a strategic "stay",
+        # and _patchSpeed's strategic branch (vWanted) comes before the cooperative one (docs/sim2sim.md 6.12)
+        coop_blocked=hv & help_left & ~strategic_go & ~lead_ok_l & ~changed & ~(right_adj & (lane == 1)),
     )
 

@@ -78,10 +78,18 @@ class MergeAdvice(NamedTuple):
     blocking_follower: jax.Array   # (N,) bool, asked as the blocking follower of an urgent merger
 
 
-def update_lookahead(lookahead, v, dt):
-    """LC2013's ``myLookAheadSpeed`` after one step at speed ``v``."""
+def update_lookahead(lookahead, v, dt, on_ramp=False):
+    """LC2013's ``myLookAheadSpeed`` after one step at speed ``v``; 0 ``on_ramp``: on a single-lane edge (the on-ramp)
+    SUMO runs no lane changer, and ``_patchSpeed`` resets the model there each step (``changed()``), so a merger's
+    look-ahead speed starts from its speed where the acceleration lane begins, not from its insertion speed."""
     memory = 1.0 - (1.0 - LOOK_AHEAD_SPEED_MEMORY) * dt
-    return jnp.where(v > lookahead, v, jnp.maximum(0.0, memory * lookahead + (1.0 - memory) * v))
+    updated = jnp.where(v > lookahead, v, jnp.maximum(0.0, memory * lookahead + (1.0 - memory) * v))
+    return jnp.where(on_ramp, 0.0, updated)
+
+
+def on_ramp(road, lane, x):
+    """(N,) on the on-ramp edge (lane 0 before the merging point), where SUMO has no lane changer."""
+    return (lane == 0) & (x < road.merge_start)
 
 
 def brake_gap(d: DriverParams, v, dt):

@@ -19,16 +19,17 @@ def run(small, params, state, steps, control=None):
     return state, history
 
 
-@pytest.mark.parametrize("v_lane1, yields", [(0.3, True), (1.0, False), (4.0, False)])
-def test_slow_down_for_blocked_only_below_decel_times_the_step(small, quiet_params, v_lane1, yields):
-    # LC2013 compares the lane-1 vehicle's speed with ACCEL2SPEED(decel) = decel x step length (0.45 m/s here),
-    # not with decel in m/s: only an (almost) standing lane-1 vehicle follows a blocked merger ahead of it.
+@pytest.mark.parametrize("v_lane1, yields", [(0.3, True), (4.0, True), (5.0, False)])
+def test_slow_down_for_blocked_only_below_decel_in_metres_per_second(small, quiet_params, v_lane1, yields):
+    # SUMO 1.28's LC2013 compares the lane-1 vehicle's speed with getMaxDecel() itself (4.5 m/s here), not with
+    # ACCEL2SPEED(decel) = 0.45 m/s: measured in replayed traffic (docs/sim2sim.md 6.12; a vehicle at 2.35 m/s took
+    # the follow speed behind the blocked merger to 0.2 mm/s), pinned against SUMO in tests/test_sumo_replay.py.
     from zmerge_jax.dynamics import idm, strategic
     from zmerge_jax.dynamics.neighbours import lane_neighbours
 
     sim, _, _ = small
     d, road = quiet_params.driver, quiet_params.road
-    assert float(d.decel) * float(quiet_params.sim.step_length) == pytest.approx(0.45)
+    assert float(d.decel) == pytest.approx(4.5)
     state = sim.state_from_arrays(quiet_params, [299.0, 280.0], [0.0, v_lane1], [0, 1])
     veh = state.vehicles
     r_lead = lane_neighbours(sim.layout, state.sorted_keys, (1, -1))[4]

@@ -11,8 +11,8 @@ from sumo_validate import replay
 pytestmark = pytest.mark.xdist_group("sumo_replay")  # one worker records the road once (make test: -n 2)
 
 STEPS = 500          # the recorded run (as test_merge_events, so the compiled simulate is shared)
-AGREE_STEPS = 10     # 1 s after each arrival: later a ramp vehicle can part from SUMO's where a merger ahead of it
-                     # changed lanes with its back still on the ramp (SUMO keeps it the ramp's leader; 6.11)
+AGREE_STEPS = 30     # 3 s after each arrival (1 s before the model kept a merger whose rear is still on the ramp
+                     # the ramp follower's leader, as SUMO does; docs/sim2sim.md 6.12)
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +53,25 @@ def test_one_step_parity_from_sumo_states_is_close_off_the_merge(recorded, defau
             assert z["p50"] < 0.01, (name, z)     # away from the merge the fast step is SUMO's step
     text = replay.onestep_text(result)
     assert "next speed p50" in text
+
+
+def test_the_rebuilt_lookahead_speed_is_sumos_on_the_ramp_and_the_acceleration_lane(recorded, default_cfg):
+    # LC2013's myLookAheadSpeed, read from SUMO (getParameter, two decimals), against replay.lookahead_history's
+    # rebuild from SUMO's speeds (strategic.update_lookahead, 0 on the single-lane ramp): equal wherever it decides
+    # something, on lane 0 (docs/sim2sim.md 6.12; carried over from the insertion speed it was off by up to 20 m/s)
+    seen = []
+
+    def probe(ts, t, present, where):
+        if t % 5 == 0:
+            seen.extend((t, u, *where(u), float(ts.vehicle.getParameter(u, "laneChangeModel.lookAheadSpeed")))
+                        for u in present if where(u)[0] == 0)
+
+    steps = 300
+    sumo, ids, _ = replay.sumo_replay(default_cfg, recorded, steps, probe)
+    col = {u: j for j, u in enumerate(ids)}
+    rebuilt = replay.lookahead_history(default_cfg, sumo)
+    start = float(default_cfg.road.merge_start)
+    on_accel = [abs(rebuilt[t, col[u]] - s) for t, u, _, x, s in seen if x >= start]
+    on_ramp = [abs(rebuilt[t, col[u]] - s) for t, u, _, x, s in seen if x < start]
+    assert len(on_accel) > 20 and len(on_ramp) > 20
+    assert max(on_accel) < 0.006 and max(on_ramp) < 0.006

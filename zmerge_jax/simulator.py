@@ -158,9 +158,10 @@ class Simulator:
         car_lead = Neighbour(jnp.where(nearer, p_slot, lead.slot), lead.exists | nearer)
         v_follow = follow_speed(v, gap_to(car_lead), speed_of(car_lead), car_lead.exists, veh.min_gap, free)
         # and the last vehicle on the next edge of its lane (SUMO's planMove looks that far at any speed)
-        lead_next = next_edge_leaders(layout, sorted_keys, lane, x, (road.merge_start, road.accel_lane_end))
+        next_exists, next_x, next_v = next_edge_leaders(layout, sorted_keys, lane, x,
+                                                        (road.merge_start, road.accel_lane_end), (x, v))
         v_follow = jnp.minimum(v_follow, jnp.where(
-            lead_next.exists, follow_speed(v, gap_to(lead_next), speed_of(lead_next), True, veh.min_gap, free), jnp.inf))
+            next_exists, follow_speed(v, next_x - d.length - x, next_v, True, veh.min_gap, free), jnp.inf))
         lane_end = road.accel_lane_end - x
         v_stop = jnp.where(lane == 0, krauss.stop_speed(d_own, v, lane_end, dt) if use_krauss
                            else idm.stop_speed(d_own, v, lane_end, v0, dt, free), jnp.inf)

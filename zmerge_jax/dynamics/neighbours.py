@@ -179,19 +179,27 @@ def lane_neighbours(layout: KeyLayout, sorted_keys, offsets=(1, -1)):
     return tuple(Neighbour(col, col >= 0) for col in in_slot_order)
 
 
-def next_edge_leaders(layout: KeyLayout, sorted_keys, lane, x, boundaries) -> Neighbour:
-    """Per slot, the first vehicle of its own lane past the next of ``boundaries`` ahead of it: SUMO's planMove
-    follows, besides the leader on its lane, the last vehicle on the next lane of its route (docs/model.md step 1).
+def next_edge_leaders(layout: KeyLayout, sorted_keys, lane, x, boundaries, values):
+    """Per slot, ``values`` (a tuple of (N,) arrays, e.g. x and v) of the first vehicle of its own lane past the next
+    of ``boundaries`` ahead of it, and whether there is one: SUMO's planMove follows, besides the leader on its lane,
+    the last vehicle on the next lane of its route (docs/model.md step 1).
 
     ``boundaries``: the x where one edge ends and the next begins (ascending, a static number of them); a slot
-    past the last has none. The (lane, boundary) table is ``num_lanes x len(boundaries)`` searches, one gather
-    per slot. The result may be the slot's own-lane leader (where nothing is between)."""
+    past the last has none. The (lane, boundary) table is ``num_lanes x len(boundaries)`` searches; each slot picks
+    its entry by a select over that small table (no per-slot gather). The vehicle may be the slot's own-lane
+    leader (where nothing is between). Returns ``(exists, *values)``, each (N,)."""
     b = jnp.stack([jnp.asarray(v, jnp.float32) for v in boundaries])
     nb, nl = b.shape[0], layout.num_lanes
     q_lane = jnp.repeat(jnp.arange(nl, dtype=jnp.int32), nb)
     lead, _ = find_neighbours(layout, sorted_keys, jnp.tile(b, nl), jnp.full((nl * nb,), -1, jnp.int32), q_lane,
                               jnp.ones((nl * nb,), bool))
+    tables = [take(val, jnp.maximum(lead.slot, 0)) for val in values]
     k = jnp.sum(x[..., None] >= b, axis=-1).astype(jnp.int32)   # boundaries at or behind the slot
-    idx = jnp.clip(lane, 0, nl - 1) * nb + jnp.minimum(k, nb - 1)
-    ok = (k < nb) & take(lead.exists, idx)
-    return Neighbour(jnp.where(ok, take(lead.slot, idx), -1), ok)
+    idx = jnp.where(k < nb, jnp.clip(lane, 0, nl - 1) * nb + k, -1)
+    exists = jnp.zeros(x.shape, bool)
+    out = [jnp.zeros(x.shape, val.dtype) for val in values]
+    for e in range(nl * nb):  # static: a handful of entries
+        here = idx == e
+        exists = exists | (here & lead.exists[e])
+        out = [jnp.where(here, t[e], o) for t, o in zip(tables, out)]
+    return (exists, *out)

@@ -30,8 +30,8 @@ its leader and follower in lane 1.
 - **Patch speed**: every vehicle takes the lowest advice within ``[max(0, v - decel dt), vMax]`` (vMax:
   its car-following speed), blended ``lc_cooperative_speed x advice + (1 - lc_cooperative_speed) x vMax``;
   advice outside that range is ignored (so a follower never brakes harder than ``decel`` for a merger).
-- **slowDownForBlocked**: a lane-1 vehicle on the merging zone slower than ``decel x dt`` (SUMO's
-  ``ACCEL2SPEED(decel)``: 0.45 m/s at 0.1 s steps, i.e. all but standing) follows the blocked merger just
+- **slowDownForBlocked**: a lane-1 vehicle on the merging zone slower than ``decel``'s number in m/s (SUMO
+  1.28's ``getSpeed() < getMaxDecel()``: 4.5 m/s by default, measured) follows the blocked merger just
   ahead of it on the acceleration lane (and the most downstream one) as if it were in its own lane: slow
   queues let standing mergers in.
 - A lane-1 vehicle that is asked as a blocking follower changes left to make room where it can
@@ -133,6 +133,12 @@ def _behind_leader(d: DriverParams, v, planned, gap_l, v_l, a_l, remaining, v0, 
     return target, jnp.minimum(planned, jnp.maximum(0.0, v - fall_decel * dt))
 
 
+def lookahead_distance(d: DriverParams, lookahead, min_gap):
+    """LC2013's ``laDist`` for a change to the left: ``look-ahead speed x LOOK_FORWARD x lc_strategic x
+    lc_lookahead_left + 2 (length + minGap)``."""
+    return lookahead * LOOK_FORWARD * d.lc_strategic * d.lc_lookahead_left + 2.0 * (d.length + min_gap)
+
+
 def urgency(params: SimParams, veh: VehicleState, lookahead, wants: jax.Array):
     """(urgent (N,), remaining seconds (N,), distance to the dead end (N,)) of vehicles that ``wants`` to leave
     the acceleration lane; the look-ahead speed is the updated one."""
@@ -140,7 +146,7 @@ def urgency(params: SimParams, veh: VehicleState, lookahead, wants: jax.Array):
     left_space = road.accel_lane_end - veh.x
     in_zone = veh.active & (veh.lane == 1) & (veh.x > road.merge_start) & (veh.x <= road.accel_lane_end)
     occupation = jnp.sum(jnp.where(in_zone, d.length + veh.min_gap, 0.0))
-    la_dist = lookahead * LOOK_FORWARD * d.lc_strategic * d.lc_lookahead_left + 2.0 * (d.length + veh.min_gap)
+    la_dist = lookahead_distance(d, lookahead, veh.min_gap)
     urgent = wants & (d.lc_strategic >= 0) & (left_space - occupation < la_dist)
     remaining = jnp.maximum(params.sim.step_length, left_space / jnp.maximum(lookahead, idm.NUMERICAL_EPS) / URGENCY)
     return urgent, remaining, left_space
@@ -307,7 +313,9 @@ def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, bloc
                           free) -> tuple:
     """LC2013 ``slowDownForBlocked``: a slow lane-1 vehicle on the merging zone follows the blocked merger
     just ahead of it on the acceleration lane, and the most downstream blocked one, as if they were in its
-    lane (``POSITION_EPS`` closer), while it is slower than ``ACCEL2SPEED(decel)`` = ``decel x dt`` m/s.
+    lane (``POSITION_EPS`` closer), while its speed in m/s is below ``decel``'s number (SUMO 1.28 compares
+    ``getSpeed() < getMaxDecel()``, 4.5 m/s by default: measured on replayed traffic, docs/sim2sim.md 6.12; the
+    model compared with ``decel x dt`` from 2026-12-20 to 6.12).
 
     ``q`` (K,): the slots that may be such a vehicle where ``q_valid`` (every lane-1 vehicle from the merging
     point to the dead end must be among them: ``lane_from``); ``blocked`` (N,): mergers that want to change
@@ -317,7 +325,7 @@ def slow_down_for_blocked(params: SimParams, veh: VehicleState, q, q_valid, bloc
     dt = params.sim.step_length
     n = veh.x.shape[-1]
     x, v, min_gap, free = take(veh.x, q), take(veh.v, q), take(veh.min_gap, q), take(free, q)
-    slow = q_valid & take(veh.active, q) & (take(veh.lane, q) == 1) & (x > road.merge_start) & (v < d.decel * dt)
+    slow = q_valid & take(veh.active, q) & (take(veh.lane, q) == 1) & (x > road.merge_start) & (v < d.decel)
     first = argmax_first(jnp.where(blocked, veh.x, -jnp.inf))
     rl, rl_exists = jnp.maximum(take(right_lead.slot, q), 0), take(right_lead.exists, q)
     candidates = ((take(blocked, rl) & rl_exists, rl), (jnp.any(blocked) & (veh.x[first] > x), jnp.broadcast_to(first, q.shape)))

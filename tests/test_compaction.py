@@ -47,13 +47,15 @@ def sim_runs():
     return sim, params, on, plain
 
 
-def _assert_same(tree, ref, rtol, atol):
+def _assert_same(tree, ref, rtol, atol, jerk_rtol=None):
     """Discrete leaves exactly; floats to ``rtol``/``atol``: XLA fuses the smaller shapes differently, which can
     move a float by an ulp (``keep_right`` here; at the default 128 slots and 48-slot views the simulator's
-    results were bit-identical, BENCHMARKS.md)."""
+    results were bit-identical, BENCHMARKS.md). ``jerk_rtol``: the summed |jerk| (a second difference of speed
+    over the step, so an ulp of a speed is 1 / dt^2 = 100 of its ulps) to this instead, where given."""
     for (name, a), (_, b) in zip(_leaves(tree), _leaves(ref)):
         if a.dtype.kind == "f":
-            np.testing.assert_allclose(a, b, rtol=rtol, atol=atol, err_msg=name)
+            tol = jerk_rtol if jerk_rtol is not None and "jerk" in name else rtol
+            np.testing.assert_allclose(a, b, rtol=tol, atol=atol, err_msg=name)
         else:
             np.testing.assert_array_equal(a, b, err_msg=name)
 
@@ -63,9 +65,10 @@ def test_views_equal_all_slots(sim_runs):
     """Every field of every slot (empty ones too), every counter and every per-step metric: discrete ones exactly,
     floats to 1e-4 relative: on all 128 slots the strategic advice is computed on the acceleration lane's
     candidates, on a view on every slot (``strategic.CANDIDATE_SHARE``), which rounds differently (measured
-    largest difference 1.9e-4 in a step's summed |jerk| of 8 m/s^3, 2026-12-16)."""
+    largest difference 1.9e-4 in a step's summed |jerk| of 8 m/s^3, 2026-12-16; 6.8e-4 of 31 m/s^3, with the
+    next-edge leader's follow speed, 2026-12-21: summed |jerk| to 2e-3)."""
     _, _, on, plain = sim_runs
-    _assert_same(on, plain, rtol=1e-4, atol=1e-3)
+    _assert_same(on, plain, rtol=1e-4, atol=1e-3, jerk_rtol=2e-3)
 
 
 @SIM_RUNS

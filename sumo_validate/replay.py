@@ -167,6 +167,19 @@ def zone(cfg: Config, lane: int, x: float) -> str:
     return f"lane {lane} {part}"
 
 
+def advised(sim, params, state, control):
+    """``state`` (a post-movement state, e.g. SUMO's put into the fast model) with LC2013's advice for the next step
+    computed on it, as SUMO's lane changer does after its movement: what a fast step from it then applies."""
+    from zmerge_jax.dynamics.lane_change import lane_changes
+    from zmerge_jax.dynamics.neighbours import sort_keys
+
+    veh = state.vehicles
+    lc = lane_changes(params, sim.layout, veh, sort_keys(sim.layout, veh.active, veh.lane, veh.x), control,
+                      sim.driver_model, sim.accel_slots, sim.no_pass_right)
+    return state.replace(vehicles=veh.replace(lc_advice=lc.lc_advice, lookahead_speed=lc.lookahead_speed,
+                                              merge_blocked=lc.merge_blocked, coop_blocked=lc.coop_blocked))
+
+
 def onestep(cfg: Config, traj, every: int = 10, steps: int | None = None, top: int = 4, sim=None, params=None) -> dict:
     """One-step parity from SUMO's states along the replay of ``traj`` (module docstring): by zone, the median and
     p90 of |fast - SUMO| next speed, how many differ by more than ``ONE_STEP_TOLERANCE`` (and in how many the fast
@@ -174,8 +187,6 @@ def onestep(cfg: Config, traj, every: int = 10, steps: int | None = None, top: i
     import jax
     import jax.numpy as jnp
 
-    from zmerge_jax.dynamics.lane_change import lane_changes
-    from zmerge_jax.dynamics.neighbours import sort_keys
     from zmerge_jax.simulator import Simulator
     from zmerge_jax.types import VehicleControl
 
@@ -216,15 +227,7 @@ def onestep(cfg: Config, traj, every: int = 10, steps: int | None = None, top: i
         return {}
     ctrl = VehicleControl.none(n)
 
-    def advised(s):
-        # LC2013's advice for the next step, computed as SUMO's lane changer does: on this (post-movement) state
-        veh = s.vehicles
-        lc = lane_changes(params, sim.layout, veh, sort_keys(sim.layout, veh.active, veh.lane, veh.x), ctrl,
-                          sim.driver_model, sim.accel_slots, sim.no_pass_right)
-        return s.replace(vehicles=veh.replace(lc_advice=lc.lc_advice, lookahead_speed=lc.lookahead_speed,
-                                              merge_blocked=lc.merge_blocked, coop_blocked=lc.coop_blocked))
-
-    step = jax.jit(jax.vmap(lambda s: sim.step(jax.random.PRNGKey(0), advised(s), params, ctrl)[0]))
+    step = jax.jit(jax.vmap(lambda s: sim.step(jax.random.PRNGKey(0), advised(sim, params, s, ctrl), params, ctrl)[0]))
     st = jax.tree_util.tree_map(lambda *z: jnp.stack(z), *now)
     v_fast = np.asarray(step(st).vehicles.v)
     by_zone = collections.defaultdict(list)

@@ -5,12 +5,10 @@ follow speed and with the fast model's step from the same state (docs/sim2sim.md
 import jax
 import pytest
 
-from zmerge_jax.dynamics.lane_change import lane_changes
-from zmerge_jax.dynamics.neighbours import sort_keys
 from zmerge_jax.types import VehicleControl
 
 from sumo_validate.network import HV_TYPE, MERGE, build_scenario
-from sumo_validate.replay import quiet
+from sumo_validate.replay import advised, quiet
 from sumo_validate.settings import SumoSettings, import_sumo
 
 pytestmark = pytest.mark.xdist_group("sumo_lc2013")
@@ -68,10 +66,5 @@ def test_slow_down_for_blocked_threshold_is_decel_in_metres_per_second(default_c
                                   [0, 1, 2], from_ramp=[True, False, False])
     # the advice SUMO gave in the insertion step's lane-change phase, computed on the same state, then one step
     control = VehicleControl.none(sim.num_slots)
-    veh = state.vehicles
-    lc = lane_changes(quiet_params, sim.layout, veh, sort_keys(sim.layout, veh.active, veh.lane, veh.x), control,
-                      sim.driver_model, sim.accel_slots, sim.no_pass_right)
-    state = state.replace(vehicles=veh.replace(lc_advice=lc.lc_advice, lookahead_speed=lc.lookahead_speed,
-                                               merge_blocked=lc.merge_blocked, coop_blocked=lc.coop_blocked))
-    state, _ = step(jax.random.PRNGKey(0), state, quiet_params, control)
+    state, _ = step(jax.random.PRNGKey(0), advised(sim, quiet_params, state, control), quiet_params, control)
     assert float(state.vehicles.v[1]) == pytest.approx(after["a"], abs=0.01)

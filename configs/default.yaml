@@ -35,7 +35,6 @@ driver:                     # SUMO defaults for IDM; LC2013-like lane changing
   lc_strategic: 1.0              # LC2013 lcStrategic
   lc_lookahead_left: 2.0         # LC2013 lcLookaheadLeft
   speed_gain_threshold: 0.2
-  speed_gain_lookahead: 1.0
   keep_right_time: 5.0
   keep_right_acceptance_time: 7.0
   overtake_right: false

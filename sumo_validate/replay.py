@@ -3,6 +3,7 @@
     python -m sumo_validate.replay roads [--mainline 1.25 --ramp 1] [--envs 32] [--fast-seed 11] [--roads 0,4] \\
         [--duration 300] [--json F]
     python -m sumo_validate.replay onestep --road 15 [--mainline 1.25 --ramp 1] [--every 10] [--top 4]
+    python -m sumo_validate.replay speedgain --road 15 [--mainline 1.25 --ramp 1]
 
 Where ``merge_events`` compares SUMO's own runs with the fast model's in distribution, this takes the fast model's
 roads (``merge_events.fast_runs``: the roads of ``merge_grid.fast_grid``, recorded) and plays each again in SUMO
@@ -18,6 +19,9 @@ SUMO speeds; the fast model's lane changer computes its speed advice on that sta
 movement) and one fast step then gives every vehicle's next speed, compared with SUMO's, by zone, with the
 largest differences and SUMO's lane-change state (``getLaneChangeStatePretty``) of those vehicles. The
 speed-gain and keep-right sums start from zero (they decide lane changes, not speeds).
+``speedgain``: the fast lane changer on every step of SUMO's replay, its sums carried along SUMO's trajectory:
+the lane changes both make on the same states, and LC2013's speed-gain sum at its threshold in both
+(``speed_gain_trace``).
 """
 from __future__ import annotations
 
@@ -245,6 +249,111 @@ def onestep(cfg: Config, traj, every: int = 10, steps: int | None = None, top: i
     return out
 
 
+def speed_gain_trace(cfg: Config, traj, steps: int | None = None, sim=None, params=None) -> dict:
+    """The fast lane changer on SUMO's own states, every step of the replay of ``traj`` (docs/sim2sim.md 6.13).
+
+    SUMO records each step's state and, for mainline vehicles, LC2013's speed-gain sum over its threshold
+    (``getParameter("laneChangeModel.speedGainLP")``: SUMO 1.28 keeps the sums as fixed-point integers and prints
+    their integer quotient, so ``>= 1`` reads "at the threshold"). The fast ``lane_changes`` then runs on every
+    post-movement, pre-change SUMO state (x, v and acceleration of step t, the lane of step t - 1: SUMO changes lanes
+    after its movement and inserts after that) with its own speed-gain and keep-right sums carried along SUMO's
+    trajectory (reset where SUMO changed lanes or inserted). Returns, by zone: the lane changes SUMO made, those
+    the fast model makes on the same states, both; and on lane 1 the vehicle-steps where the fast sum is at its
+    threshold, SUMO's is, and where they agree."""
+    import jax
+    import jax.numpy as jnp
+
+    from zmerge_jax.dynamics.lane_change import lane_changes
+    from zmerge_jax.dynamics.neighbours import sort_keys
+    from zmerge_jax.simulator import Simulator
+    from zmerge_jax.types import VehicleControl
+
+    rec = []
+
+    def probe(ts, t, present, where):
+        row = {}
+        for vid in present:
+            zl, x = where(vid)
+            lp = int(ts.vehicle.getParameter(vid, "laneChangeModel.speedGainLP")) if zl >= 1 else 0
+            row[vid] = (zl, x, ts.vehicle.getSpeed(vid), ts.vehicle.getAcceleration(vid), lp)
+        rec.append(row)
+
+    sumo_replay(cfg, traj, steps, probe)
+    first_lane = {a[0]: a[3] for arr in arrivals(traj).values() for a in arr}
+    if sim is None:
+        sim, params = Simulator.from_config(quiet(cfg))
+    n, big_t = sim.num_slots, len(rec)
+    x, v, acc = (np.zeros((big_t, n), np.float32) for _ in range(3))
+    lane, lane_pre, lp = (np.zeros((big_t, n), np.int32) for _ in range(3))
+    run, ramp, new = (np.zeros((big_t, n), bool) for _ in range(3))
+    slot_of, free, prev = {}, list(range(n))[::-1], {}
+    for t, row in enumerate(rec):
+        for vid in [u for u in slot_of if u not in row]:
+            free.append(slot_of.pop(vid))
+        for vid, (zl, xv, vv, av, lpv) in row.items():
+            if vid not in slot_of:
+                if not free:
+                    raise ValueError(f"step {t}: SUMO holds more than the {n} slots of the fast simulator")
+                slot_of[vid] = free.pop()
+            j = slot_of[vid]
+            x[t, j], v[t, j], acc[t, j], lane[t, j], lp[t, j] = xv, vv, av, zl, lpv
+            ramp[t, j], new[t, j], run[t, j] = first_lane[vid] == 0, vid not in prev, vid in prev
+            lane_pre[t, j] = prev[vid][0] if vid in prev else zl
+        prev = row
+    ctrl = VehicleControl.none(n)
+    hold = ctrl.replace(lane_change_mask=jnp.ones((n,), bool))  # no change of its own: the sums as they stand
+    base = sim.reset(jax.random.PRNGKey(0), params).vehicles
+    layout = sim.layout
+
+    def one(carry, inp):
+        sgl, sgr, kr, la = carry
+        xt, vt, at, lane_t, run_t, ramp_t, lane_after, new_t = inp
+        veh = base.replace(active=run_t, x=xt, v=vt, accel=at, lane=lane_t, from_ramp=ramp_t,
+                           vehicle_id=jnp.where(run_t, jnp.arange(n), -1), speed_gain_left=sgl, speed_gain_right=sgr,
+                           keep_right=kr, lookahead_speed=la)
+        keys = sort_keys(layout, veh.active, veh.lane, veh.x)
+        lc = lane_changes(params, layout, veh, keys, ctrl, sim.driver_model, sim.accel_slots, sim.no_pass_right)
+        held = lane_changes(params, layout, veh, keys, hold, sim.driver_model, sim.accel_slots, sim.no_pass_right)
+        reset = (run_t & (lane_after != lane_t)) | new_t | ~run_t
+        z = jnp.zeros_like(sgl)
+        carry = tuple(jnp.where(reset, z, a) for a in (held.speed_gain_left, held.speed_gain_right, held.keep_right,
+                                                       held.lookahead_speed))
+        return carry, (lc.direction, held.speed_gain_left)
+
+    z = jnp.zeros((n,), jnp.float32)
+    _, (fast_dir, fast_sum) = jax.lax.scan(one, (z, z, z, z), tuple(jnp.asarray(a) for a in (
+        x, v, acc, lane_pre, run, ramp, lane, new)))
+    fast_dir, fast_sum = np.asarray(fast_dir), np.asarray(fast_sum)
+    sumo_dir = np.where(run, lane - lane_pre, 0)
+    changes = collections.defaultdict(lambda: {"sumo": 0, "fast": 0, "both": 0})
+    for t, j in zip(*np.nonzero(run & ((sumo_dir != 0) | (fast_dir != 0)))):
+        key = f"{zone(cfg, int(lane_pre[t, j]), float(x[t, j]))} {'left' if (sumo_dir[t, j] or fast_dir[t, j]) > 0 else 'right'}"
+        changes[key]["sumo"] += int(sumo_dir[t, j] != 0)
+        changes[key]["fast"] += int(fast_dir[t, j] != 0)
+        changes[key]["both"] += int(sumo_dir[t, j] != 0 and sumo_dir[t, j] == fast_dir[t, j])
+    d = params.driver
+    at_fast = fast_sum >= float(d.speed_gain_threshold / d.lc_speed_gain)
+    sums = {}
+    for t, j in zip(*np.nonzero(run & (lane_pre == 1) & (lane == 1))):
+        z_ = sums.setdefault(zone(cfg, 1, float(x[t, j])), {"n": 0, "sumo": 0, "fast": 0, "agree": 0})
+        z_["n"] += 1
+        z_["sumo"] += int(lp[t, j] >= 1)
+        z_["fast"] += int(at_fast[t, j])
+        z_["agree"] += int((lp[t, j] >= 1) == at_fast[t, j])
+    return {"changes": dict(sorted(changes.items())), "sums": dict(sorted(sums.items())), "steps": big_t}
+
+
+def speed_gain_text(result: dict) -> str:
+    lines = [f"lane changes on SUMO's states ({result['steps']} steps): SUMO / fast / both"]
+    for name, c in result["changes"].items():
+        lines.append(f"  {name:30s} {c['sumo']:5d} / {c['fast']:5d} / {c['both']:5d}")
+    lines.append("lane 1, speed-gain sum at its threshold (vehicle-steps): SUMO / fast / agree of n")
+    for name, c in result["sums"].items():
+        lines.append(f"  {name:30s} {c['sumo']:6d} / {c['fast']:6d} / {c['agree']:6d} of {c['n']:6d} "
+                     f"({100.0 * c['agree'] / max(c['n'], 1):.1f} %)")
+    return "\n".join(lines)
+
+
 def onestep_text(result: dict) -> str:
     lines = []
     for name, z in result.items():
@@ -258,7 +367,7 @@ def onestep_text(result: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sumo_validate.replay", description=__doc__.split("\n")[0])
-    ap.add_argument("mode", choices=("roads", "onestep"))
+    ap.add_argument("mode", choices=("roads", "onestep", "speedgain"))
     ap.add_argument("--config", default=str(mg.DEFAULT_CONFIG))
     ap.add_argument("--mainline", type=float, default=1.25, help="mainline demand factor of the cell")
     ap.add_argument("--ramp", type=float, default=1.0, help="ramp demand factor of the cell")
@@ -294,6 +403,9 @@ def main(argv=None) -> int:
               f"(acceleration lane), {s['fast']['queue_ramp']:.2f} / {s['sumo']['queue_ramp']:.2f} (ramp); mean speed "
               f"{s['fast']['mean_speed']:.2f} / {s['sumo']['mean_speed']:.2f} m/s")
         result = {"rows": rows, "summary": s}
+    elif args.mode == "speedgain":
+        result = speed_gain_trace(cfg, runs[args.road], steps)
+        print(speed_gain_text(result))
     else:
         result = onestep(cfg, runs[args.road], args.every, steps, args.top)
         print(onestep_text(result))

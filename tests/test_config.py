@@ -85,6 +85,16 @@ def test_malformed_override_and_missing_file(tmp_path):
         load_config(bad)
 
 
+def test_a_retired_setting_loads_from_an_old_file_and_is_refused_as_an_override(tmp_path):
+    old = tmp_path / "old.yaml"
+    old.write_text("driver:\n  speed_gain_lookahead: 1.0\n  lc_speed_gain: 1.5\n")
+    assert load_config(old).driver.lc_speed_gain == 1.5     # e.g. a shipped policy's config.yaml
+    with pytest.raises(ConfigError, match="no longer a setting"):
+        load_config(DEFAULT_CONFIG, ["driver.speed_gain_lookahead=2"])
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_config(DEFAULT_CONFIG, ["driver.speed_gain_horizon=2"])
+
+
 def test_cli_reports_config_errors_cleanly():
     out = subprocess.run([sys.executable, "-m", "zmerge_jax.cli", "simulate", "--config", str(DEFAULT_CONFIG),
                           "--set", "traffic.penetration_rate=2", "--steps", "1"], capture_output=True, text=True)

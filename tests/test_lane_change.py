@@ -147,6 +147,26 @@ def test_speed_gain_left_only_where_the_left_lane_lasts_20_seconds(small, quiet_
         assert float(history[lanes.index(2)][0].vehicles.v[0]) <= top
 
 
+@pytest.mark.parametrize("leader_x, leader_accel, grows", [(300.0, -1.0, False), (140.0, 0.5, True)])
+def test_speed_gain_compares_lc2013s_anticipated_speeds(small, quiet_params, leader_x, leader_accel, grows):
+    # LC2013's anticipateFollowSpeed: with no leader accelerating, each lane's largest safe speed (here, 200 m behind
+    # a braking leader and on the free left lane, both above v0, so equal: the left sum decays by 0.8 per second); with
+    # an accelerating leader 40 m ahead, the follow speed one step on from v + a (1 - dt), lower than on the free left
+    # lane: the sum grows. The IDM speed 1 s ahead (the model before) grew it in both (docs/sim2sim.md 6.13)
+    from zmerge_jax.dynamics.lane_change import lane_changes
+
+    sim, _, _ = small
+    state = sim.state_from_arrays(quiet_params, [100.0, leader_x], [15.0, 14.0], [1, 1], accel=[0.0, leader_accel])
+    veh = state.vehicles.replace(speed_gain_left=state.vehicles.speed_gain_left.at[0].set(0.1))
+    lc = lane_changes(quiet_params, sim.layout, veh, state.sorted_keys, VehicleControl.none(sim.num_slots),
+                      sim.driver_model, sim.accel_slots, sim.no_pass_right)
+    dt = float(quiet_params.sim.step_length)
+    if grows:
+        assert float(lc.speed_gain_left[0]) > 0.1
+    else:
+        assert float(lc.speed_gain_left[0]) == pytest.approx(0.1 * 0.8 ** dt, rel=1e-5)
+
+
 def test_keep_right_desire_is_lc2013s_legacy_acceptance(small, quiet_params):
     sim, _, _ = small
     d, road, dt = quiet_params.driver, quiet_params.road, float(quiet_params.sim.step_length)

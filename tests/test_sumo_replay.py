@@ -75,3 +75,25 @@ def test_the_rebuilt_lookahead_speed_is_sumos_on_the_ramp_and_the_acceleration_l
     on_ramp = [abs(rebuilt[t, col[u]] - s) for t, u, _, x, s in seen if x < start]
     assert len(on_accel) > 20 and len(on_ramp) > 20
     assert max(on_accel) < 0.006 and max(on_ramp) < 0.006
+
+
+def test_the_fast_lane_changer_on_sumos_states_changes_where_sumo_does(recorded, default_cfg, small, quiet_params):
+    # every step of the replay: the fast lane changer on SUMO's pre-change state, its sums carried along SUMO's
+    # trajectory. With LC2013's anticipateFollowSpeed (the safe speed, or the follow speed one step on from
+    # v + a (1 - dt) where a leader accelerates) it makes SUMO's changes and no other; with the IDM speed 1 s ahead
+    # it changed left for speed upstream where SUMO saw no gain, and its sum was at the threshold where SUMO's was not
+    # in 13 % of these lane-1 vehicle-steps (1.6 % now; docs/sim2sim.md 6.13)
+    sim, _, _ = small
+    result = replay.speed_gain_trace(default_cfg, recorded, 500, sim=sim, params=quiet_params)
+    changes = result["changes"]
+    mainline = [c for name, c in changes.items() if name.startswith("lane")]
+    assert sum(c["sumo"] for c in mainline) >= 5
+    for name, c in changes.items():
+        if name.startswith("lane"):
+            assert c["sumo"] == c["fast"] == c["both"], (name, c)
+        else:  # the mergers' changes (one of 13 here is a step late in the fast model)
+            assert c["both"] >= c["sumo"] - 1 and c["fast"] <= c["sumo"], (name, c)
+    sums = result["sums"]
+    n = sum(c["n"] for c in sums.values())
+    assert n > 1000 and sum(c["sumo"] for c in sums.values()) > 50
+    assert sum(c["agree"] for c in sums.values()) >= 0.97 * n, replay.speed_gain_text(result)

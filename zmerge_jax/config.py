@@ -120,7 +120,6 @@ class DriverConfig:
     lc_lookahead_left: float = _f(2.0, 0.0, 100.0, lo_open=True, doc="LC2013 lcLookaheadLeft: factor of the "
                                   "look-ahead distance for changes to the left")
     speed_gain_threshold: float = _f(0.2, 0.0, 100.0, lo_open=True, doc="accumulated relative gain that triggers a change")
-    speed_gain_lookahead: float = _f(1.0, 0.0, 20.0, lo_open=True, doc="horizon of the anticipated speed per lane, s")
     keep_right_time: float = _f(5.0, 0.0, 100.0, lo_open=True, doc="seconds of a free right lane before returning right")
     keep_right_acceptance_time: float = _f(7.0, 0.0, 100.0, lo_open=True, doc="LC2013's legacy keep-right acceptance: "
                                            "the acceptance time is this x (v0 / speed limit) x max(1, v) s (SUMO's 7)")
@@ -526,11 +525,20 @@ def _check_range(value, meta: Mapping, key: str) -> None:
         raise ConfigError(f"{key} = {value!r} is out of range: allowed {left}{lo_s}, {hi_s}{right}")
 
 
+# settings that no longer exist, with why: a configuration written before (a run folder's config.yaml, a shipped
+# policy's) still loads, without them
+RETIRED_KEYS = {
+    "driver.speed_gain_lookahead": "LC2013's anticipated lane speeds have no horizon (docs/sim2sim.md 6.13)",
+}
+
+
 def from_dict(cls, data: Mapping | None, key: str = ""):
-    """Build dataclass ``cls`` from a (nested) mapping, rejecting unknown keys and wrong types."""
+    """Build dataclass ``cls`` from a (nested) mapping, rejecting unknown keys and wrong types (``RETIRED_KEYS``
+    are dropped)."""
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise ConfigError(f"{key or 'config'} must be a mapping of settings, got {type(data).__name__}")
+    data = {k: v for k, v in data.items() if _join(key, k) not in RETIRED_KEYS}
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
@@ -605,6 +613,9 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
     data = _deepcopy(data)
     for text in overrides:
         path, value = parse_override(text)
+        if ".".join(path) in RETIRED_KEYS:
+            raise ConfigError(f"override {text!r}: {'.'.join(path)} is no longer a setting: "
+                              f"{RETIRED_KEYS['.'.join(path)]}")
         node = data
         for p in path[:-1]:
             child = node.get(p)

@@ -55,7 +55,6 @@ class DriverParams:
     lc_strategic: jax.Array
     lc_lookahead_left: jax.Array
     speed_gain_threshold: jax.Array
-    speed_gain_lookahead: jax.Array        # s
     keep_right_time: jax.Array             # s
     keep_right_acceptance_time: jax.Array  # LC2013 legacy factor: acceptance = this x v0 / limit x max(1, v)
     overtake_right: jax.Array              # () 0/1

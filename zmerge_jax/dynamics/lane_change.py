@@ -4,12 +4,18 @@
   logic and the speed advice it gives itself and its lane-1 neighbours: ``strategic.py``); it changes where
   the gaps are safe (a non-urgent one only where lane 1 is not slower than its own speed).
 - Cooperative: a lane-1 vehicle asked to make room by such a merger changes left where it can, unless the
-  change is more inconvenient (relative speed loss) than ``lc_cooperative``.
-- Speed gain: a mainline vehicle accumulates the relative gain of the anticipated speed in the left
-  (right) lane, ``dt * (v_target - v_own) / max(v_target, v_own)``, decaying by 0.5 per second when
-  there is none; it changes when the sum exceeds ``speed_gain_threshold / lc_speed_gain`` and the target
-  lane runs on for ``SPEED_GAIN_MIN_SECONDS`` at its speed (LC2013's ``neighDist / max(0.1, v) > 20``,
-  ``neighDist`` counted from the start of the stretch it is on: ``road.route_dist``).
+  change is more inconvenient than ``lc_cooperative`` (the relative speed loss, or its right speed-gain sum over
+  the left threshold).
+- Speed gain (LC2013): a mainline vehicle compares the speed each lane offers (``anticipated_speed``, SUMO's
+  ``anticipateFollowSpeed``: the largest safe speed behind the lane's leader, or the follow speed one step on from
+  ``v + accel (1 - dt)`` where a leader on either lane accelerates; at most v0) by the relative gain
+  ``(v_target - v_own) / max(v_target, 10 m/s)``. The left sum grows by ``dt x gain``, decays by half per second
+  where the own lane is better and by 0.8 where both are equal; the right sum grows by ``dt x gain`` (of either
+  sign) unless the own lane is 5 km/h better, where it decays by half. A change left needs the sum above
+  ``speed_gain_threshold / lc_speed_gain`` and a positive gain, right ten times that (``lcSpeedGainRight`` 0.1),
+  and the target lane running on for ``SPEED_GAIN_MIN_SECONDS`` at the own speed (LC2013's
+  ``neighDist / max(0.1, v) > 20``, ``neighDist`` counted from the start of the stretch it is on:
+  ``road.route_dist``).
 - Keep right (LC2013, legacy acceptance time): with a right mainline lane at least as fast, the desire grows by
   ``dt * full_seconds / acceptance / keep_right_time``, ``acceptance = keep_right_acceptance_time * v0 /
   speed_limit * max(1, v)`` and ``full_seconds`` the time the right lane can be driven at v0 (its
@@ -51,6 +57,8 @@ from zmerge_jax.types import SimParams, VehicleControl, VehicleState
 
 SPEED_GAIN_MIN_SECONDS = 20.0  # MSLCM_LC2013: a speed-gain change needs the target lane for this long at the own speed
 SPEED_GAIN_MIN_SPEED = 0.1     # m/s, ... with the speed floored at this
+SPEED_GAIN_RIGHT = 0.1         # LC2013 lcSpeedGainRight (SUMO's default): the right threshold is the left's over this
+SPEED_GAIN_RIGHT_MARGIN = 5.0 / 3.6  # m/s, LC2013: the right sum decays where the own lane is this much better
 
 
 class LaneChangeResult(NamedTuple):
@@ -68,16 +76,34 @@ def _take(values, nb: Neighbour, fill):
     return jnp.where(nb.exists, take(values, jnp.maximum(nb.slot, 0)), fill)
 
 
-def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour, free=None):
-    """IDM speed after ``speed_gain_lookahead`` seconds behind ``leader`` (constant acceleration)."""
+def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour, accelerating, dist,
+                      model: str = "idm"):
+    """LC2013's ``anticipateFollowSpeed``: the speed a lane offers behind ``leader``, at most ``v0``.
+
+    Where a leader on either of the two lanes compared accelerates (``accelerating``), the car-following speed one
+    step on from ``v + accel (1 - dt)`` (``maxSpeed1s``) behind ``leader``, or behind a standing obstacle ``dist``
+    ahead where there is none; otherwise the largest safe speed on insertion terms (``maximumSafeFollowSpeed``
+    behind the leader, ``maximumSafeStopSpeed`` for ``dist``). ``dist`` is the lane's ``route_dist``."""
     d = params.driver
-    gap = _take(veh.x, leader, 0.0) - d.length - veh.x
+    dt = params.sim.step_length
+    bumper = jnp.where(leader.exists, _take(veh.x, leader, 0.0) - d.length - veh.x, dist + veh.min_gap)
     v_l = _take(veh.v, leader, 0.0)
-    acc = idm.idm_acceleration(d, veh.v,
-                               jnp.where(leader.exists, gap, idm.FREE_ROAD_GAP),
-                               jnp.where(leader.exists, v_l, veh.v), v0,
-                               jnp.where(leader.exists, veh.min_gap, 0.0), free)
-    return jnp.clip(veh.v + acc * d.speed_gain_lookahead, 0.0, v0)
+    v1s = veh.v + d.accel * (1.0 - dt)
+    if model == "krauss":
+        follow = krauss.follow_speed(d, v1s, bumper, v_l, True, veh.min_gap, dt)
+    else:
+        follow = idm.follow_speed(d, v1s, bumper, v_l, True, v0, veh.min_gap, dt, idm.free_term(d, v1s, v0))
+    safe = jnp.where(leader.exists, krauss.safe_follow_speed(d, veh.v, bumper - veh.min_gap, v_l, dt, on_insertion=True),
+                     krauss.safe_stop_speed(dist, d.decel, d.tau, dt))
+    return jnp.minimum(v0, jnp.where(accelerating, follow, safe))
+
+
+def _accelerating(veh: VehicleState, *leaders: Neighbour):
+    """LC2013's ``acceleratingLeader``: a leader on either lane compared has a positive acceleration."""
+    out = jnp.zeros(veh.x.shape, bool)
+    for nb in leaders:
+        out = out | (nb.exists & (_take(veh.accel, nb, 0.0) > 0.0))
+    return out
 
 
 def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour, model: str = "idm"):
@@ -188,34 +214,42 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     hv_right_ok = right_adj & (right_lane >= 1)  # HVs never move onto the acceleration lane
 
     free = idm.free_term(d, veh.v, v0)
-    v_own = anticipated_speed(params, veh, v0, own_lead, free)
-    v_left = anticipated_speed(params, veh, v0, l_lead, free)
-    v_right = anticipated_speed(params, veh, v0, r_lead, free)
+    route = route_dist(road, x)
+    v_own_l = anticipated_speed(params, veh, v0, own_lead, _accelerating(veh, own_lead, l_lead), route, model)
+    v_left = anticipated_speed(params, veh, v0, l_lead, _accelerating(veh, own_lead, l_lead), route, model)
+    v_own_r = anticipated_speed(params, veh, v0, own_lead, _accelerating(veh, own_lead, r_lead), route, model)
+    v_right = anticipated_speed(params, veh, v0, r_lead, _accelerating(veh, own_lead, r_lead), route, model)
     prev_left = veh.speed_gain_left
     if lc2013:
         np_applies, np_advice, np_impulse, np_delta_v = no_pass_right_advice(
             params, veh, l_lead, left_adj, urgent & strategic_left & hv, v0, free, model)
-        v_own_left = jnp.where(np_applies, jnp.minimum(v_own, np_advice), v_own)  # LC2013's thisLaneVSafe
+        v_own_left = jnp.where(np_applies, jnp.minimum(v_own_l, np_advice), v_own_l)  # LC2013's thisLaneVSafe
         prev_left = prev_left + jnp.where(np_impulse, dt * np_delta_v / jnp.maximum(
             v0, strategic.RELGAIN_NORMALIZATION_MIN_SPEED), 0.0)
     else:
-        v_own_left = v_own
-    gain_left = jnp.where(mainline & left_adj,
-                          (v_left - v_own_left) / jnp.maximum(jnp.maximum(v_left, v_own_left), idm.NUMERICAL_EPS), 0.0)
-    gain_right = jnp.where(mainline & hv_right_ok,
-                           (v_right - v_own) / jnp.maximum(jnp.maximum(v_right, v_own), idm.NUMERICAL_EPS), 0.0)
-    decay = 0.5 ** dt
-    sg_left = jnp.where(gain_left > idm.NUMERICAL_EPS, prev_left + dt * gain_left, prev_left * decay)
-    sg_right = jnp.where(gain_right > idm.NUMERICAL_EPS, veh.speed_gain_right + dt * gain_right,
-                         veh.speed_gain_right * decay)
+        v_own_left = v_own_l
+    # LC2013: relativeGain = (neighLaneVSafe - thisLaneVSafe) / max(neighLaneVSafe, 10 m/s); left: the sum decays by
+    # half per second where this lane is better, by 0.8 where both are equal, else grows by dt x the gain; right:
+    # it decays by half where this lane is 5 km/h better, else grows by dt x the gain (of either sign)
+    norm = strategic.RELGAIN_NORMALIZATION_MIN_SPEED
+    left_ok = mainline & left_adj
+    right_ok = mainline & hv_right_ok
+    gain_left = jnp.where(left_ok, (v_left - v_own_left) / jnp.maximum(v_left, norm), 0.0)
+    gain_right = jnp.where(right_ok, (v_right - v_own_r) / jnp.maximum(v_right, norm), 0.0)
+    sg_left = jnp.where(v_own_left > v_left, prev_left * 0.5 ** dt,
+                        jnp.where(v_own_left == v_left, prev_left * 0.8 ** dt, prev_left + dt * gain_left))
+    sg_left = jnp.where(left_ok, sg_left, prev_left)  # a side LC2013 does not examine keeps its sum
+    sg_right = jnp.where(v_own_r - SPEED_GAIN_RIGHT_MARGIN > v_right, veh.speed_gain_right * 0.5 ** dt,
+                         veh.speed_gain_right + dt * gain_right)
+    sg_right = jnp.where(right_ok, sg_right, veh.speed_gain_right)
     threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
+    threshold_right = threshold / SPEED_GAIN_RIGHT
     # LC2013 changes for speed only where the target lane runs on for SPEED_GAIN_MIN_SECONDS at the own speed
-    route = route_dist(road, x)
     lasts = route / jnp.maximum(SPEED_GAIN_MIN_SPEED, veh.v) > SPEED_GAIN_MIN_SECONDS
-    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts
-    if lc2013:  # LC2013: a speed-gain change left needs a positive gain or the impulse of the rule above
-        speed_left = speed_left & ((gain_left > idm.NUMERICAL_EPS) | np_impulse)
-    speed_right = (sg_right > threshold) & (d.lc_speed_gain > 0) & lasts
+    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts & (gain_left > idm.NUMERICAL_EPS)
+    if lc2013:  # LC2013: ... or the impulse of the no-overtaking-on-the-right rule (changeLeftToAvoidOvertakeRight)
+        speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts & ((gain_left > idm.NUMERICAL_EPS) | np_impulse)
+    speed_right = (sg_right > threshold_right) & (d.lc_speed_gain > 0) & lasts
 
     # keep right, LC2013's legacy acceptance time (lcKeepRightAcceptanceTime -1): the seconds the right lane can be
     # driven at full speed (its length to the exit less the braking distance, and the room up to a slower leader)
@@ -229,12 +263,16 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     lead_gap = jnp.maximum(0.0, jnp.minimum(full_gap, r_gap - model_secure_gap(params, v0, r_v, model)))
     full_seconds = jnp.where(slow_right, jnp.minimum(full_seconds, lead_gap / jnp.maximum(v0 - r_v, idm.NUMERICAL_EPS)),
                              full_seconds)
-    right_acceptable = mainline & hv_right_ok & (v_right >= v_own)
+    right_acceptable = mainline & hv_right_ok & (v_right >= v_own_r)
     keep_right = jnp.where(right_acceptable, veh.keep_right + dt * full_seconds / acceptance / d.keep_right_time, 0.0)
     keep_right_go = keep_right * d.lc_keep_right >= 1.0
 
     # cooperative: asked to make room by an urgent merger (LC2013 amBlockingFollower), unless inconvenient
-    inconvenience = jnp.minimum(1.0, jnp.maximum(-gain_left, -sg_left / threshold))
+    # LC2013: the relative speed loss of the change, or the wish to change the other way (examining left: right's sum
+    # over the left threshold)
+    rel_loss = jnp.where(v_own_left == 0.0, 0.0, (v_own_left - v_left) / jnp.maximum(jnp.maximum(v_own_left, v_left),
+                                                                                   idm.NUMERICAL_EPS))
+    inconvenience = jnp.minimum(1.0, jnp.maximum(rel_loss, sg_right / threshold))
     help_left = mainline & left_adj & advice.blocking_follower & (inconvenience <= d.lc_cooperative)
     strategic_go = strategic_left & (urgent | (v_left >= veh.v))
     want_left = strategic_go | help_left | (mainline & left_adj & speed_left)

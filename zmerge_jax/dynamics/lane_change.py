@@ -6,7 +6,7 @@
 - Cooperative: a lane-1 vehicle asked to make room by such a merger changes left where it can, unless the
   change is more inconvenient than ``lc_cooperative`` (the relative speed loss, or its right speed-gain sum over
   the left threshold).
-- Speed gain (LC2013): a mainline vehicle compares the speed each lane offers (``anticipated_speed``, SUMO's
+- Speed gain (LC2013): a mainline vehicle compares the speed each lane offers (``anticipated_speeds``, SUMO's
   ``anticipateFollowSpeed``: the largest safe speed behind the lane's leader, or the follow speed one step on from
   ``v + accel (1 - dt)`` where a leader on either lane accelerates; at most v0) by the relative gain
   ``(v_target - v_own) / max(v_target, 10 m/s)``. The left sum grows by ``dt x gain``, decays by half per second
@@ -76,14 +76,14 @@ def _take(values, nb: Neighbour, fill):
     return jnp.where(nb.exists, take(values, jnp.maximum(nb.slot, 0)), fill)
 
 
-def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbour, accelerating, dist,
-                      model: str = "idm"):
-    """LC2013's ``anticipateFollowSpeed``: the speed a lane offers behind ``leader``, at most ``v0``.
+def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbour, dist, model: str = "idm"):
+    """LC2013's ``anticipateFollowSpeed`` behind ``leader``, both branches: ``(follow, safe)``.
 
-    Where a leader on either of the two lanes compared accelerates (``accelerating``), the car-following speed one
+    ``follow`` (taken where a leader on either of the two lanes compared accelerates): the car-following speed one
     step on from ``v + accel (1 - dt)`` (``maxSpeed1s``) behind ``leader``, or behind a standing obstacle ``dist``
-    ahead where there is none; otherwise the largest safe speed on insertion terms (``maximumSafeFollowSpeed``
-    behind the leader, ``maximumSafeStopSpeed`` for ``dist``). ``dist`` is the lane's ``route_dist``."""
+    ahead where there is none; ``safe`` (otherwise): the largest safe speed on insertion terms
+    (``maximumSafeFollowSpeed`` behind the leader, ``maximumSafeStopSpeed`` for ``dist``). ``dist`` is the lane's
+    ``route_dist``; ``offered_speed`` picks the branch and caps it at v0."""
     d = params.driver
     dt = params.sim.step_length
     bumper = jnp.where(leader.exists, _take(veh.x, leader, 0.0) - d.length - veh.x, dist + veh.min_gap)
@@ -95,6 +95,12 @@ def anticipated_speed(params: SimParams, veh: VehicleState, v0, leader: Neighbou
         follow = idm.follow_speed(d, v1s, bumper, v_l, True, v0, veh.min_gap, dt, idm.free_term(d, v1s, v0))
     safe = jnp.where(leader.exists, krauss.safe_follow_speed(d, veh.v, bumper - veh.min_gap, v_l, dt, on_insertion=True),
                      krauss.safe_stop_speed(dist, d.decel, d.tau, dt))
+    return follow, safe
+
+
+def offered_speed(speeds, accelerating, v0):
+    """The speed a lane offers (LC2013's ``thisLaneVSafe`` / ``neighLaneVSafe``) from ``anticipated_speeds``."""
+    follow, safe = speeds
     return jnp.minimum(v0, jnp.where(accelerating, follow, safe))
 
 
@@ -215,10 +221,11 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
 
     free = idm.free_term(d, veh.v, v0)
     route = route_dist(road, x)
-    v_own_l = anticipated_speed(params, veh, v0, own_lead, _accelerating(veh, own_lead, l_lead), route, model)
-    v_left = anticipated_speed(params, veh, v0, l_lead, _accelerating(veh, own_lead, l_lead), route, model)
-    v_own_r = anticipated_speed(params, veh, v0, own_lead, _accelerating(veh, own_lead, r_lead), route, model)
-    v_right = anticipated_speed(params, veh, v0, r_lead, _accelerating(veh, own_lead, r_lead), route, model)
+    own = anticipated_speeds(params, veh, v0, own_lead, route, model)
+    acc_l, acc_r = _accelerating(veh, own_lead, l_lead), _accelerating(veh, own_lead, r_lead)
+    v_own_l, v_own_r = offered_speed(own, acc_l, v0), offered_speed(own, acc_r, v0)
+    v_left = offered_speed(anticipated_speeds(params, veh, v0, l_lead, route, model), acc_l, v0)
+    v_right = offered_speed(anticipated_speeds(params, veh, v0, r_lead, route, model), acc_r, v0)
     prev_left = veh.speed_gain_left
     if lc2013:
         np_applies, np_advice, np_impulse, np_delta_v = no_pass_right_advice(

@@ -76,14 +76,16 @@ def _take(values, nb: Neighbour, fill):
     return jnp.where(nb.exists, take(values, jnp.maximum(nb.slot, 0)), fill)
 
 
-def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbour, dist, model: str = "idm"):
+def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbour, dist, model: str = "idm",
+                       stop_free=None):
     """LC2013's ``anticipateFollowSpeed`` behind ``leader``, both branches: ``(follow, safe)``.
 
     ``follow`` (taken where a leader on either of the two lanes compared accelerates): the car-following speed one
     step on from ``v + accel (1 - dt)`` (``maxSpeed1s``) behind ``leader``, or behind a standing obstacle ``dist``
     ahead where there is none; ``safe`` (otherwise): the largest safe speed on insertion terms
     (``maximumSafeFollowSpeed`` behind the leader, ``maximumSafeStopSpeed`` for ``dist``). ``dist`` is the lane's
-    ``route_dist``; ``offered_speed`` picks the branch and caps it at v0."""
+    ``route_dist``; ``stop_free`` may pass its ``maximumSafeStopSpeed`` (the same for every lane at a slot);
+    ``offered_speed`` picks the branch and caps it at v0."""
     d = params.driver
     dt = params.sim.step_length
     bumper = jnp.where(leader.exists, _take(veh.x, leader, 0.0) - d.length - veh.x, dist + veh.min_gap)
@@ -93,8 +95,10 @@ def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbo
         follow = krauss.follow_speed(d, v1s, bumper, v_l, True, veh.min_gap, dt)
     else:
         follow = idm.follow_speed(d, v1s, bumper, v_l, True, v0, veh.min_gap, dt, idm.free_term(d, v1s, v0))
+    if stop_free is None:
+        stop_free = krauss.safe_stop_speed(dist, d.decel, d.tau, dt)
     safe = jnp.where(leader.exists, krauss.safe_follow_speed(d, veh.v, bumper - veh.min_gap, v_l, dt, on_insertion=True),
-                     krauss.safe_stop_speed(dist, d.decel, d.tau, dt))
+                     stop_free)
     return follow, safe
 
 
@@ -221,11 +225,12 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
 
     free = idm.free_term(d, veh.v, v0)
     route = route_dist(road, x)
-    own = anticipated_speeds(params, veh, v0, own_lead, route, model)
+    stop_free = krauss.safe_stop_speed(route, d.decel, d.tau, dt)
+    own = anticipated_speeds(params, veh, v0, own_lead, route, model, stop_free)
     acc_l, acc_r = _accelerating(veh, own_lead, l_lead), _accelerating(veh, own_lead, r_lead)
     v_own_l, v_own_r = offered_speed(own, acc_l, v0), offered_speed(own, acc_r, v0)
-    v_left = offered_speed(anticipated_speeds(params, veh, v0, l_lead, route, model), acc_l, v0)
-    v_right = offered_speed(anticipated_speeds(params, veh, v0, r_lead, route, model), acc_r, v0)
+    v_left = offered_speed(anticipated_speeds(params, veh, v0, l_lead, route, model, stop_free), acc_l, v0)
+    v_right = offered_speed(anticipated_speeds(params, veh, v0, r_lead, route, model, stop_free), acc_r, v0)
     prev_left = veh.speed_gain_left
     if lc2013:
         np_applies, np_advice, np_impulse, np_delta_v = no_pass_right_advice(

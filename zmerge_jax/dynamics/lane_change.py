@@ -258,9 +258,10 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     threshold_right = threshold / SPEED_GAIN_RIGHT
     # LC2013 changes for speed only where the target lane runs on for SPEED_GAIN_MIN_SECONDS at the own speed
     lasts = route / jnp.maximum(SPEED_GAIN_MIN_SPEED, veh.v) > SPEED_GAIN_MIN_SECONDS
-    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts & (gain_left > idm.NUMERICAL_EPS)
-    if lc2013:  # LC2013: ... or the impulse of the no-overtaking-on-the-right rule (changeLeftToAvoidOvertakeRight)
-        speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts & ((gain_left > idm.NUMERICAL_EPS) | np_impulse)
+    gains = gain_left > idm.NUMERICAL_EPS  # LC2013: a speed-gain change left needs a positive gain,
+    if lc2013:  # ... or the impulse of the no-overtaking-on-the-right rule (changeLeftToAvoidOvertakeRight)
+        gains = gains | np_impulse
+    speed_left = (sg_left > threshold) & (d.lc_speed_gain > 0) & lasts & gains
     speed_right = (sg_right > threshold_right) & (d.lc_speed_gain > 0) & lasts
 
     # keep right, LC2013's legacy acceptance time (lcKeepRightAcceptanceTime -1): the seconds the right lane can be

@@ -108,12 +108,19 @@ def offered_speed(speeds, accelerating, v0):
     return jnp.minimum(v0, jnp.where(accelerating, follow, safe))
 
 
-def _accelerating(veh: VehicleState, *leaders: Neighbour):
-    """LC2013's ``acceleratingLeader``: a leader on either lane compared has a positive acceleration."""
-    out = jnp.zeros(veh.x.shape, bool)
-    for nb in leaders:
-        out = out | (nb.exists & (_take(veh.accel, nb, 0.0) > 0.0))
-    return out
+def _accelerates(veh: VehicleState, nb: Neighbour):
+    """Whether ``nb`` exists and has a positive acceleration (LC2013's ``acceleratingLeader`` takes either lane's)."""
+    return nb.exists & (_take(veh.accel, nb, 0.0) > 0.0)
+
+
+def _stop_speed_of_stretch(params: SimParams, x):
+    """``maximumSafeStopSpeed`` for ``route_dist`` at ``x``: computed for the three stretches' lengths (main, merge,
+    out) and picked per slot, as ``route_dist`` takes only those three values."""
+    d, road = params.driver, params.road
+    dt = params.sim.step_length
+    stretches = route_dist(road, jnp.stack([jnp.zeros_like(road.merge_start), road.merge_start, road.accel_lane_end]))
+    speeds = krauss.safe_stop_speed(stretches, d.decel, d.tau, dt)
+    return jnp.where(x < road.merge_start, speeds[0], jnp.where(x < road.accel_lane_end, speeds[1], speeds[2]))
 
 
 def is_safe(params: SimParams, veh: VehicleState, leader: Neighbour, follower: Neighbour, model: str = "idm"):
@@ -225,9 +232,10 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
 
     free = idm.free_term(d, veh.v, v0)
     route = route_dist(road, x)
-    stop_free = krauss.safe_stop_speed(route, d.decel, d.tau, dt)
+    stop_free = _stop_speed_of_stretch(params, x)
     own = anticipated_speeds(params, veh, v0, own_lead, route, model, stop_free)
-    acc_l, acc_r = _accelerating(veh, own_lead, l_lead), _accelerating(veh, own_lead, r_lead)
+    acc_own = _accelerates(veh, own_lead)
+    acc_l, acc_r = acc_own | _accelerates(veh, l_lead), acc_own | _accelerates(veh, r_lead)
     v_own_l, v_own_r = offered_speed(own, acc_l, v0), offered_speed(own, acc_r, v0)
     v_left = offered_speed(anticipated_speeds(params, veh, v0, l_lead, route, model, stop_free), acc_l, v0)
     v_right = offered_speed(anticipated_speeds(params, veh, v0, r_lead, route, model, stop_free), acc_r, v0)

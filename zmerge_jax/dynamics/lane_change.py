@@ -2,7 +2,7 @@
 
 - Strategic: a ramp vehicle on the acceleration lane has to change left (LC2013's urgency, the blocker
   logic and the speed advice it gives itself and its lane-1 neighbours: ``strategic.py``); it changes where
-  the gaps are safe (a non-urgent one only where lane 1 is not slower than its own speed).
+  the gaps are safe (a non-urgent one only where the speed lane 1 offers, ``offered_speed``, is not below its own).
 - Cooperative: a lane-1 vehicle asked to make room by such a merger changes left where it can, unless the
   change is more inconvenient than ``lc_cooperative`` (the relative speed loss, or its right speed-gain sum over
   the left threshold).

@@ -131,10 +131,13 @@ def test_zmerge_calibrate_end_to_end(tmp_path):
     assert report["search"]["best_loss"] < report["search"]["identity_loss"], report["search"]
     # the check scores the fitted scales on SUMO seeds and fast roads the fit never used: "after" is the calibrated
     # simulator's own loss there, not a copy of "before" (whether it is lower is the data's, not the code's: on the
-    # lc2013 model of 2026-12-20 the full-size fit does not hold at the fitting levels, docs/sim2sim.md section 4)
-    for level, check in report["check"]["losses"].items():
+    # lc2013 model of 2026-12-20 the full-size fit does not hold at the fitting levels, docs/sim2sim.md section 4). On
+    # these tiny roads (2 roads x 20 s) the fitted scales can leave one level's runs unchanged (6.13's model: "after"
+    # equal to "before" to the digit at the new demand), so a copy is told apart by the levels together
+    losses = report["check"]["losses"]
+    for level, check in losses.items():
         assert math.isfinite(check["before"]) and math.isfinite(check["after"]), (level, check)
-        assert check["after"] != check["before"], (level, check)
+    assert any(check["after"] != check["before"] for check in losses.values()), losses
     assert report["check"]["demands"] == [1.0, 0.5] and report["check"]["seeds"] == [2]
     assert {r["demand"] for r in report["check"]["rows"]} == {1.0, 0.5}
     assert set(report["check"]["losses"]) == {"fit demands", "new demands"}

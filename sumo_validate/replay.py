@@ -263,7 +263,7 @@ def speed_gain_trace(cfg: Config, traj, steps: int | None = None, sim=None, para
     import jax
     import jax.numpy as jnp
 
-    from zmerge_jax.dynamics.lane_change import lane_changes
+    from zmerge_jax.dynamics.lane_change import lane_changes, speed_gain_threshold
     from zmerge_jax.dynamics.neighbours import sort_keys
     from zmerge_jax.simulator import Simulator
     from zmerge_jax.types import VehicleControl
@@ -331,8 +331,7 @@ def speed_gain_trace(cfg: Config, traj, steps: int | None = None, sim=None, para
         changes[key]["sumo"] += int(sumo_dir[t, j] != 0)
         changes[key]["fast"] += int(fast_dir[t, j] != 0)
         changes[key]["both"] += int(sumo_dir[t, j] != 0 and sumo_dir[t, j] == fast_dir[t, j])
-    d = params.driver
-    at_fast = fast_sum >= float(d.speed_gain_threshold / d.lc_speed_gain)
+    at_fast = fast_sum >= float(speed_gain_threshold(params.driver))
     sums = {}
     for t, j in zip(*np.nonzero(run & (lane_pre == 1) & (lane == 1))):
         z_ = sums.setdefault(zone(cfg, 1, float(x[t, j])), {"n": 0, "sumo": 0, "fast": 0, "agree": 0})

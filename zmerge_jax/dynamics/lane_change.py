@@ -76,15 +76,22 @@ def _take(values, nb: Neighbour, fill):
     return jnp.where(nb.exists, take(values, jnp.maximum(nb.slot, 0)), fill)
 
 
-def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbour, dist, model: str = "idm",
-                       stop_free=None):
+def speed_gain_threshold(d):
+    """LC2013's left speed-gain threshold, ``speed_gain_threshold / lc_speed_gain`` (the right one is this over
+    ``SPEED_GAIN_RIGHT``)."""
+    return d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
+
+
+def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbour, dist, stop_free,
+                       model: str = "idm"):
     """LC2013's ``anticipateFollowSpeed`` behind ``leader``, both branches: ``(follow, safe)``.
 
     ``follow`` (taken where a leader on either of the two lanes compared accelerates): the car-following speed one
     step on from ``v + accel (1 - dt)`` (``maxSpeed1s``) behind ``leader``, or behind a standing obstacle ``dist``
     ahead where there is none; ``safe`` (otherwise): the largest safe speed on insertion terms
     (``maximumSafeFollowSpeed`` behind the leader, ``maximumSafeStopSpeed`` for ``dist``). ``dist`` is the lane's
-    ``route_dist``; ``stop_free`` may pass its ``maximumSafeStopSpeed`` (the same for every lane at a slot);
+    ``route_dist`` and ``stop_free`` its ``maximumSafeStopSpeed`` (``_stop_speed_of_stretch``: one per slot, the
+    same for every lane);
     ``offered_speed`` picks the branch and caps it at v0."""
     d = params.driver
     dt = params.sim.step_length
@@ -95,8 +102,6 @@ def anticipated_speeds(params: SimParams, veh: VehicleState, v0, leader: Neighbo
         follow = krauss.follow_speed(d, v1s, bumper, v_l, True, veh.min_gap, dt)
     else:
         follow = idm.follow_speed(d, v1s, bumper, v_l, True, v0, veh.min_gap, dt, idm.free_term(d, v1s, v0))
-    if stop_free is None:
-        stop_free = krauss.safe_stop_speed(dist, d.decel, d.tau, dt)
     safe = jnp.where(leader.exists, krauss.safe_follow_speed(d, veh.v, bumper - veh.min_gap, v_l, dt, on_insertion=True),
                      stop_free)
     return follow, safe
@@ -178,7 +183,7 @@ def no_pass_right_advice(params: SimParams, veh: VehicleState, l_lead: Neighbour
     v_max_decel = strategic.min_next_speed(d, v, dt)
     v_safe = jnp.where(v_follow >= v_max_decel, v_follow,
                        jnp.maximum(v_max_decel, v_l - strategic.HELP_OVERTAKE))
-    threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
+    threshold = speed_gain_threshold(d)
     wants_left = (veh.speed_gain_left >= threshold) & (d.lc_speed_gain > 0)
     v_safe = jnp.where(wants_left, v_safe, jnp.maximum(v_safe, v_l))
     impulse = applies & (follow(gap - 8.0 * delta_v) < v_safe)
@@ -233,12 +238,12 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     free = idm.free_term(d, veh.v, v0)
     route = route_dist(road, x)
     stop_free = _stop_speed_of_stretch(params, x)
-    own = anticipated_speeds(params, veh, v0, own_lead, route, model, stop_free)
+    own = anticipated_speeds(params, veh, v0, own_lead, route, stop_free, model)
     acc_own = _accelerates(veh, own_lead)
     acc_l, acc_r = acc_own | _accelerates(veh, l_lead), acc_own | _accelerates(veh, r_lead)
     v_own_l, v_own_r = offered_speed(own, acc_l, v0), offered_speed(own, acc_r, v0)
-    v_left = offered_speed(anticipated_speeds(params, veh, v0, l_lead, route, model, stop_free), acc_l, v0)
-    v_right = offered_speed(anticipated_speeds(params, veh, v0, r_lead, route, model, stop_free), acc_r, v0)
+    v_left = offered_speed(anticipated_speeds(params, veh, v0, l_lead, route, stop_free, model), acc_l, v0)
+    v_right = offered_speed(anticipated_speeds(params, veh, v0, r_lead, route, stop_free, model), acc_r, v0)
     prev_left = veh.speed_gain_left
     if lc2013:
         np_applies, np_advice, np_impulse, np_delta_v = no_pass_right_advice(
@@ -262,7 +267,7 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     sg_right = jnp.where(v_own_r - SPEED_GAIN_RIGHT_MARGIN > v_right, veh.speed_gain_right * 0.5 ** dt,
                          veh.speed_gain_right + dt * gain_right)
     sg_right = jnp.where(right_ok, sg_right, veh.speed_gain_right)
-    threshold = d.speed_gain_threshold / jnp.maximum(d.lc_speed_gain, 1e-9)
+    threshold = speed_gain_threshold(d)
     threshold_right = threshold / SPEED_GAIN_RIGHT
     # LC2013 changes for speed only where the target lane runs on for SPEED_GAIN_MIN_SECONDS at the own speed
     lasts = route / jnp.maximum(SPEED_GAIN_MIN_SPEED, veh.v) > SPEED_GAIN_MIN_SECONDS

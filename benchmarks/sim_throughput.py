@@ -57,8 +57,10 @@ def reference_kernel(sim: Simulator, params, num_steps: int):
             lead_key = keys[jnp.clip(pos, 0, sim.num_slots - 1)]
             has_lead = veh.active & (pos < sim.num_slots) & (layout.lane(lead_key) == veh.lane)
             li = layout.slot(lead_key)
+            # the float power as every earlier release computed it (idm.free_term squares at delta 4 since session 21)
+            free = (veh.v / jnp.maximum(v0, idm.NUMERICAL_EPS)) ** d.delta
             v_safe = idm.follow_speed(d, veh.v, veh.x[li] - d.length - veh.x, veh.v[li], has_lead, v0,
-                                      veh.min_gap, dt)
+                                      veh.min_gap, dt, free)
             v_next = idm.finalize_speed(d, veh.v, v_safe, v0, dt)
             # keep the road filled: wrap positions so the active count stays that of the input states
             x = jnp.where(veh.active, jnp.mod(veh.x + v_next * dt, params.road.accel_lane_end), veh.x)

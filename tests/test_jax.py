@@ -164,3 +164,29 @@ def test_flat_gathers_and_scatters_equal_plain_indexing_under_vmap():
         np.testing.assert_array_equal(twice(ours, (None, 0, None))(vals[0, 0], drop_idx, upd[0, 0]),
                                       plain(jnp.broadcast_to(vals[0, 0], vals.shape), drop_idx,
                                             jnp.broadcast_to(upd[0, 0], upd.shape)))
+
+
+def test_prefix_count_equals_cumsum_under_vmap():
+    """dynamics.gather.prefix_count (shifted adds) is jnp.cumsum of a bool row, also at lengths that are not powers
+    of two."""
+    from zmerge_jax.dynamics.gather import prefix_count
+    rng = np.random.default_rng(4)
+    for n in (1, 5, 128):
+        flags = rng.random((3, n)) < 0.5
+        got = jax.jit(jax.vmap(prefix_count))(jnp.asarray(flags))
+        np.testing.assert_array_equal(got, np.cumsum(flags, axis=-1))
+        assert got.dtype == jnp.int32
+
+
+def test_idm_free_term_squares_at_delta_4_and_powers_otherwise(small):
+    """idm.free_term: (v / v0)^delta, by two squarings at delta 4 (one branch) and the float power elsewhere, also
+    with the parameters batched (both branches, selected)."""
+    from zmerge_jax.dynamics import idm
+    _, params, _ = small
+    v = jnp.linspace(0.0, 40.0, 9)
+    for delta in (4.0, 2.5):
+        d = params.driver.replace(delta=jnp.float32(delta))
+        np.testing.assert_allclose(jax.jit(idm.free_term)(d, v, 32.0), (np.asarray(v) / 32.0) ** delta, rtol=1e-6)
+    got = jax.vmap(lambda delta: idm.free_term(params.driver.replace(delta=delta), v, 32.0))(
+        jnp.array([4.0, 2.5], jnp.float32))
+    np.testing.assert_allclose(got, (np.asarray(v)[None] / 32.0) ** np.array([[4.0], [2.5]]), rtol=1e-6)

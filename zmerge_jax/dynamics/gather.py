@@ -94,3 +94,16 @@ def materialize(values):
     chain (e.g. the Threefry hash behind random draws) read by many consumers is cheaper stored once.
     """
     return scatter_set(jnp.zeros_like(values), jnp.arange(values.shape[0], dtype=jnp.int32), values)
+
+
+def prefix_count(flags):
+    """``jnp.cumsum(flags)`` of a 1-D bool (or small int) array, as int32: ``log2(n)`` shifted adds.
+
+    XLA's CPU backend lowers ``cumsum`` to two reduce-windows that run as scalar loops; along 128 slots the
+    shifted adds are about 2.3x faster (BENCHMARKS.md 2026-12-21, session 21). Exact (integers)."""
+    c = flags.astype(jnp.int32)
+    n, shift = c.shape[0], 1
+    while shift < n:  # static
+        c = c + jnp.concatenate([jnp.zeros((shift,), jnp.int32), c[:-shift]])
+        shift *= 2
+    return c

@@ -4,6 +4,7 @@ See docs/sumo_reference.md (IDM). All functions are elementwise and broadcast ov
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from zmerge_jax.types import DriverParams
@@ -24,8 +25,17 @@ def secure_gap(p: DriverParams, v, v_leader):
 
 
 def free_term(p: DriverParams, v, v0):
-    """(v / v0)^delta: the free-road part of IDM, the same for every leader a vehicle looks at."""
-    return (v / jnp.maximum(v0, NUMERICAL_EPS)) ** p.delta
+    """(v / v0)^delta: the free-road part of IDM, the same for every leader a vehicle looks at.
+
+    At SUMO's default delta = 4 (a scalar, so one branch runs; batched parameters compute both and select) two
+    squarings replace the float power, which XLA's CPU backend computes as a log and an exp per element."""
+    r = v / jnp.maximum(v0, NUMERICAL_EPS)
+
+    def squared_twice(r):
+        r2 = r * r
+        return r2 * r2
+
+    return jax.lax.cond(p.delta == 4.0, squared_twice, lambda r: r ** p.delta, r)
 
 
 def idm_acceleration(p: DriverParams, v, gap, v_leader, v0, s0, free=None):

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm, krauss
-from zmerge_jax.dynamics.gather import materialize, take
+from zmerge_jax.dynamics.gather import materialize, prefix_count, take
 from zmerge_jax.road import lane_start
 from zmerge_jax.types import SimParams, VehicleState
 
@@ -134,7 +134,7 @@ def insert_arrivals(key_arrive, key_type, params: SimParams, veh: VehicleState, 
 
     # The k-th inserting lane takes the k-th free slot (the lowest slot of that free rank).
     rank = jnp.cumsum(want) - 1
-    free_rank = jnp.cumsum(free) - 1
+    free_rank = prefix_count(free) - 1
     match = free[None, :] & (free_rank[None, :] == rank[:, None])  # (L, N)
     first = jnp.min(jnp.where(match, slots, n), axis=1)
     ok = want & (first < n)

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from zmerge_jax.dynamics.gather import scatter_set, take
+from zmerge_jax.dynamics.gather import prefix_count, scatter_set, take
 
 X_SCALE = 256.0  # quantisation steps per metre
 INACTIVE_KEY = 2 ** 31 - 1  # an empty slot; its lane field is >= num_lanes
@@ -124,7 +124,7 @@ def compact(sorted_keys, keep):
     ``keep`` is in sorted order. Returns keys of the same shape, dropped entries as ``INACTIVE_KEY`` at the end.
     """
     n = sorted_keys.shape[-1]
-    kept = jnp.cumsum(keep) - 1
+    kept = prefix_count(keep) - 1
     pos = jnp.where(keep, kept, n - 1)
     out = jnp.full_like(sorted_keys, INACTIVE_KEY)
     # Dropped entries all write INACTIVE_KEY to the last position; kept ones to their rank.

@@ -11,6 +11,7 @@ for the emptier roads of a batch.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -57,13 +58,16 @@ def main(argv=None):
             jax.block_until_ready(f(keys, st))
             fns[(root, n)] = (f, st)
     best = {k: float("inf") for k in fns}
+    walls = {k: [] for k in fns}
     for _ in range(args.repeat):
         for k, (f, st) in fns.items():
-            t0 = time.process_time()
+            t0, w0 = time.process_time(), time.perf_counter()
             jax.block_until_ready(f(keys, st))
             best[k] = min(best[k], time.process_time() - t0)
+            walls[k].append(time.perf_counter() - w0)
     for (root, n), t in best.items():
-        print(f"{root}: {n:4d} slots {t / args.envs * 1e6:7.2f} us per env-step (CPU clock, best of {args.repeat})")
+        print(f"{root}: {n:4d} slots {t / args.envs * 1e6:7.2f} us per env-step (CPU clock, best of {args.repeat}); "
+              f"wall clock median {statistics.median(walls[(root, n)]) / args.envs * 1e6:7.2f}")
 
 
 if __name__ == "__main__":

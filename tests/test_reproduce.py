@@ -1,9 +1,11 @@
 """``zmerge reproduce --quick`` end to end with real SUMO: every cell, the figures, resuming, failures, bad input.
 
-One quick run (module fixture) serves every test that needs one. It is kept small: the four methods at one PR
-(``--prs 0.6``: each SUMO unit is a process of its own, started, compiled and scored, so every PR more costs a
-unit per method and reference policy; more than one PR is the same loop), one seed each, 40 s in SUMO and
-``TRAIN_STEPS`` of smoke training, since what is checked is the pipeline, not a result. Its processes (this one, the interrupted run and every SUMO worker) share one JAX persistent
+One quick run (module fixture) serves every test that needs one. It is kept small: two methods (``QUICK_METHODS``:
+one with lane changes, one without; every method's training and scoring is the same code, and each is checked on
+its own in tests/test_training.py, test_env.py and test_shipped_policies.py) at one PR (``--prs 0.6``: each SUMO
+unit is a process of its own, started, compiled and scored, so every PR more costs a unit per method and reference
+policy; more than one PR is the same loop), one seed each, 40 s in SUMO and ``TRAIN_STEPS`` of smoke training,
+since what is checked is the pipeline, not a result. Its processes (this one, the interrupted run and every SUMO worker) share one JAX persistent
 compilation cache in a temporary folder, so that a program compiled once (the twin's and a policy's, the same at
 every PR and seed) is not compiled again in the next process; a cache changes no result (the same executable).
 """
@@ -28,6 +30,7 @@ from zmerge_jax.cli import main  # noqa: E402
 DURATION = "40"
 FIRST_SEED = "401"  # development SUMO seeds (docs/seeds.md): 5001 and up are for reported results
 PRS = (0.6,)
+QUICK_METHODS = tuple(m for m in METHODS if m in ("zmerge", "baseline2"))  # baseline2: test_a_failing_unit breaks it
 TRAIN_STEPS = "200"  # two chunks of smoke.yaml's 100 steps: a checkpoint to score, not a learned policy
 FIGURES = ("speed_over_time.png", "space_time.png", "acceleration_profiles.png", "queue_length.png", "decision_time.png")
 pytestmark = pytest.mark.xdist_group("reproduce_quick")  # one worker runs the quick run once (make test: -n 2)
@@ -39,7 +42,8 @@ CACHE_SETTINGS = {"jax_compilation_cache_dir": None, "jax_persistent_cache_min_c
 def quick_args(out) -> list[str]:
     return ["reproduce", "--quick", "--out", str(out), "--config", str(DEFAULT_CONFIG), "--duration", DURATION,
             "--first-sumo-seed", FIRST_SEED, "--train-config", str(ROOT / "configs" / "smoke.yaml"),
-            "--train-steps", TRAIN_STEPS, "--prs", ",".join(f"{pr:g}" for pr in PRS), "--no-progress"]
+            "--train-steps", TRAIN_STEPS, "--prs", ",".join(f"{pr:g}" for pr in PRS), "--methods", ",".join(QUICK_METHODS),
+            "--no-progress"]
 
 
 def statuses(out) -> dict:
@@ -109,20 +113,20 @@ def test_quick_run_fills_every_cell_figure_and_unit(quick_run):
     assert quick_run["rc"] == 0
     results = json.loads((out / "results.json").read_text())
     units = results["units"]
-    assert len(units) == len(METHODS) + len(PRS) * (len(METHODS) + len(REFERENCES))
+    assert len(units) == len(QUICK_METHODS) + len(PRS) * (len(QUICK_METHODS) + len(REFERENCES))
     assert all(u["status"] in ("done", "cached") and u["result"] for u in units)
-    for label in METHODS + REFERENCES:
+    for label in QUICK_METHODS + REFERENCES:
         for pr in PRS:
             cell = results["aggregate"][label][f"{pr:g}"]
             for key in ("average_speed_mps", "ramp_success_rate_pct", "queue_accel_lane_mean", "decision_ms_p90"):
                 assert cell[key]["n"] == 1, (label, pr, key)
     table = (out / "table.md").read_text()
-    assert table.count("(paper ") == len(METHODS) * len(PRS) * 3 and "n/a" not in table.split("---\n")[0]
+    assert table.count("(paper ") == len(QUICK_METHODS) * len(PRS) * 3 and "n/a" not in table.split("---\n")[0]
     assert "(paper 23.28 ± 0.78; Δ" in table  # Z-Merge's efficiency at PR 60
     for name in FIGURES:
         assert (out / name).stat().st_size > 10_000, name
     # beside the success rate, in every table that has it: the ramp demand served and still waiting
-    for heading, labels in (("## Effect of PRs on the performance of Z-Merge and Baselines", METHODS),
+    for heading, labels in (("## Effect of PRs on the performance of Z-Merge and Baselines", QUICK_METHODS),
                             ("## Reference policies on the same seeds", REFERENCES)):
         rows = table_rows(table, heading)
         assert [r["PR (%)"] for r in rows] == [f"{100 * pr:g}" for pr in PRS]
@@ -182,7 +186,7 @@ def test_a_failing_unit_is_reported_and_every_other_cell_filled(quick_run, tmp_p
     assert all("checkpoint" in f["error"] for f in results["failed"])
     table = (out / "table.md").read_text()
     assert table.count("FAILED") == len(scored) and "not a readable zmerge checkpoint" in table
-    for label in set(METHODS + REFERENCES) - {"baseline2"}:
+    for label in set(QUICK_METHODS + REFERENCES) - {"baseline2"}:
         assert set(results["aggregate"][label]) == {f"{pr:g}" for pr in PRS}
     assert "baseline2" not in results["aggregate"]
 

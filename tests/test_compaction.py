@@ -47,15 +47,21 @@ def sim_runs():
     return sim, params, on, plain
 
 
+ACCEL_ATOL = 1e-4  # m/s^2: a slot's acceleration is (v' - v) / dt, so an ulp of a speed (3.8e-6 at 32 m/s) is 3.8e-5
+
+
 def _assert_same(tree, ref, rtol, atol, jerk_rtol=None):
     """Discrete leaves exactly; floats to ``rtol``/``atol``: XLA fuses the smaller shapes differently, which can
     move a float by an ulp (``keep_right`` here; at the default 128 slots and 48-slot views the simulator's
     results were bit-identical, BENCHMARKS.md). ``jerk_rtol``: the summed |jerk| (a second difference of speed
-    over the step, so an ulp of a speed is 1 / dt^2 = 100 of its ulps) to this instead, where given."""
+    over the step, so an ulp of a speed is 1 / dt^2 = 100 of its ulps) to this instead, where given. The slots'
+    acceleration (a difference of speeds over dt) to at least ``ACCEL_ATOL``: measured 1.9e-5 apart for one slot of
+    256 once ``idm.free_term`` squares (session 21), one ulp of its speed."""
     for (name, a), (_, b) in zip(_leaves(tree), _leaves(ref)):
         if a.dtype.kind == "f":
             tol = jerk_rtol if jerk_rtol is not None and "jerk" in name else rtol
-            np.testing.assert_allclose(a, b, rtol=tol, atol=atol, err_msg=name)
+            np.testing.assert_allclose(a, b, rtol=tol, atol=max(atol, ACCEL_ATOL) if name.endswith(".accel") else atol,
+                                       err_msg=name)
         else:
             np.testing.assert_array_equal(a, b, err_msg=name)
 

@@ -12,6 +12,7 @@ from zmerge_jax.types import DriverParams
 NUMERICAL_EPS = 1e-3   # SUMO's NUMERICAL_EPS, guards the gap and desired-speed divisions
 FREE_ROAD_GAP = 1e6    # SUMO's freeSpeed uses a 1e6 m gap and no minGap
 LANE_END_STOP_GAP = 0.01  # SUMO's stopSpeed returns 0 below this gap
+SQUARED_DELTA = 4.0  # SUMO's default IDM delta: free_term computes (v / v0)^4 by two squarings
 
 
 def desired_speed(p: DriverParams, speed_limit):
@@ -35,7 +36,7 @@ def free_term(p: DriverParams, v, v0):
         r2 = r * r
         return r2 * r2
 
-    return jax.lax.cond(p.delta == 4.0, squared_twice, lambda r: r ** p.delta, r)
+    return jax.lax.cond(p.delta == SQUARED_DELTA, squared_twice, lambda r: r ** p.delta, r)
 
 
 def idm_acceleration(p: DriverParams, v, gap, v_leader, v0, s0, free=None):

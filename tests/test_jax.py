@@ -178,6 +178,21 @@ def test_prefix_count_equals_cumsum_under_vmap():
         assert got.dtype == jnp.int32
 
 
+def test_materialize_flags_returns_the_flags_under_vmap():
+    """dynamics.gather.materialize_flags packs bools into the bits of one int32 array, stores it and unpacks: the
+    same flags, for 1 and 31 of them, batched; 0 or 32 flags are refused by name."""
+    from zmerge_jax.dynamics.gather import materialize_flags
+    rng = np.random.default_rng(5)
+    for k in (1, 31):
+        flags = rng.random((k, 3, 7)) < 0.5
+        got = jax.jit(jax.vmap(lambda *f: materialize_flags(*f)))(*jnp.asarray(flags))
+        assert len(got) == k and all(g.dtype == jnp.bool_ for g in got)
+        np.testing.assert_array_equal(np.stack(got), flags)
+    for k in (0, 32):
+        with pytest.raises(ValueError, match="1 to 31 flags"):
+            materialize_flags(*([jnp.zeros(3, bool)] * k))
+
+
 def test_idm_free_term_squares_at_delta_4_and_powers_otherwise(small):
     """idm.free_term: (v / v0)^delta, by two squarings at delta 4 (one branch) and the float power elsewhere, also
     with the parameters batched (both branches, selected)."""

@@ -107,3 +107,14 @@ def prefix_count(flags):
         c = c + jnp.concatenate([jnp.zeros((shift,), jnp.int32), c[:-shift]])
         shift *= 2
     return c
+
+
+def materialize_flags(*flags):
+    """The bool arrays ``flags`` (same shape, at most 31) unchanged, computed once: packed as bits of one int32
+    array, stored by one ``materialize`` and unpacked (a shift and a mask each). Cheaper than a scatter per flag
+    where several decisions share a long chain that XLA would otherwise recompute in each consumer."""
+    if not 0 < len(flags) <= 31:
+        raise ValueError(f"materialize_flags takes 1 to 31 flags, got {len(flags)}")
+    bits = sum(f.astype(jnp.int32) << k for k, f in enumerate(flags))
+    stored = materialize(bits.reshape(-1)).reshape(bits.shape)
+    return tuple((stored >> k) & 1 == 1 for k in range(len(flags)))

@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 
 from zmerge_jax.dynamics import idm, krauss, strategic
-from zmerge_jax.dynamics.gather import scatter_max, take
+from zmerge_jax.dynamics.gather import materialize_flags, scatter_max, take
 from zmerge_jax.dynamics.neighbours import KeyLayout, Neighbour, lane_neighbours, restrict
 from zmerge_jax.road import lanes_adjacent, route_dist
 from zmerge_jax.types import SimParams, VehicleControl, VehicleState
@@ -307,6 +307,10 @@ def lane_changes(params: SimParams, layout: KeyLayout, veh: VehicleState, sorted
     # --- safety and one change per gap ---------------------------------------------------------
     safe_left = lead_ok_l & foll_ok_l
     safe_right = is_safe(params, veh, r_lead, r_foll, model)
+    # stored once: each is read by several of the outputs below, and XLA would recompute its chain (the anticipated
+    # speeds, gap tests and desires) in every output's fusion (BENCHMARKS.md 2026-12-22, session 22)
+    strategic_go, help_left, want_left, want_right, safe_left, safe_right, lead_ok_l = materialize_flags(
+        strategic_go, help_left, want_left, want_right, safe_left, safe_right, lead_ok_l)
     blocked_now = hv & strategic_go & ~safe_left
     pieces = [(advice.dest, advice.value),
               strategic.slow_down_for_blocked(params, veh, q1, q1_valid, blocked_now, r_lead, v0, free)]

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from zmerge_jax.dynamics.gather import prefix_count, scatter_set, take
+from zmerge_jax.dynamics.gather import materialize, prefix_count, scatter_set, take
 
 X_SCALE = 256.0  # quantisation steps per metre
 INACTIVE_KEY = 2 ** 31 - 1  # an empty slot; its lane field is >= num_lanes
@@ -79,7 +79,10 @@ def count_at_most(sorted_keys, query):
     the count to within one block. A branchless binary search of ``block / 2, ..., 1`` finishes it. The
     comparisons are one elementwise pass (every key a scalar per environment), where each binary step is a
     gather of its own; on the CPU at 128 slots (``block`` 4: 32 comparisons, 2 steps) it is about 2.5x faster than
-    the 8-step search over all keys (BENCHMARKS.md 2026-12-21, session 17), with the same counts."""
+    the 8-step search over all keys (BENCHMARKS.md 2026-12-21, session 17), with the same counts. The counts are
+    stored once (``materialize``): XLA's CPU backend otherwise fuses the 32 comparisons into every consumer of a
+    count (each gather of a neighbour key, each scatter of a neighbour column) and recomputes them there, about
+    twenty times over in the lane-change phase (BENCHMARKS.md 2026-12-22, session 22)."""
     n = sorted_keys.shape[-1]
     block = 1 << max(0, (n // SPLITTERS).bit_length() - 1)
     pos = jnp.zeros(jnp.shape(query), jnp.int32)
@@ -91,7 +94,7 @@ def count_at_most(sorted_keys, query):
         cand = jnp.minimum(pos + step, n)
         pos = jnp.where(take(sorted_keys, cand - 1) <= query, cand, pos)
         step >>= 1
-    return pos
+    return materialize(pos.reshape(-1)).reshape(pos.shape)
 
 
 def find_neighbours(layout: KeyLayout, sorted_keys, x, self_slot, target_lane, valid):

@@ -34,8 +34,8 @@ GROUPS = ("AV", "HV")
 def vehicle_fates(rec: dict, merge_start: float) -> list[dict]:
     """Per ramp vehicle of one run's record (``FIELDS`` -> (T, N) arrays after each step), in slot order: ``av``,
     ``merged``, ``stopped`` (before merging), ``removed`` (left the road on lane 0 before the record's end),
-    ``open`` (on lane 0 at the end, never stopped: unresolved), ``merge_x``, ``speed_at_mp`` (m/s at its first step at or past
-    ``merge_start``; nan if it never got there) and ``stop_step`` (its first stop's step, -1: none)."""
+    ``open`` (on lane 0 at the end, never stopped: unresolved), ``merge_x``, ``speed_at_mp`` (m/s at its first
+    step at or past ``merge_start``; nan if it never got there) and ``stop_step`` (its first stop's step, -1: none)."""
     steps = rec["active"].shape[0]
     fates = []
     for slot, start, end in vehicle_spans(rec["active"], rec["x"]):
@@ -57,6 +57,13 @@ def vehicle_fates(rec: dict, merge_start: float) -> list[dict]:
     return fates
 
 
+def success_pct(fates: list[dict]) -> tuple[float, int]:
+    """(ramp success over the resolved vehicles of ``fates``, %, and how many were resolved)."""
+    resolved = [f for f in fates if not f["open"]]
+    success = sum(f["merged"] and not f["stopped"] and not f["removed"] for f in resolved)
+    return (100.0 * success / len(resolved) if resolved else float("nan")), len(resolved)
+
+
 def fate_summary(fates: list[dict]) -> dict:
     """``{"AV"|"HV": {...}}`` over the vehicles of that population (module docstring); a population with no ramp
     vehicle is left out."""
@@ -65,11 +72,9 @@ def fate_summary(fates: list[dict]) -> dict:
         g = [f for f in fates if f["av"] == (group == "AV")]
         if not g:
             continue
-        resolved = [f for f in g if not f["open"]]
-        success = sum(f["merged"] and not f["stopped"] and not f["removed"] for f in resolved)
+        pct, resolved = success_pct(g)
         col = lambda key: np.array([f[key] for f in g], float)  # noqa: E731
-        out[group] = dict(vehicles=len(g), resolved=len(resolved),
-                          success_pct=100.0 * success / len(resolved) if resolved else float("nan"),
+        out[group] = dict(vehicles=len(g), resolved=resolved, success_pct=pct,
                           stopped_pct=100.0 * col("stopped").mean(), removed_pct=100.0 * col("removed").mean(),
                           open_pct=100.0 * col("open").mean(),
                           merge_x_median=float(np.nanmedian(col("merge_x"))) if col("merged").any() else float("nan"),
@@ -80,11 +85,10 @@ def fate_summary(fates: list[dict]) -> dict:
 
 def run_summary(fates: list[dict], step_length: float) -> dict:
     """One run: ramp success over its resolved ramp vehicles (both populations) and its first stopper."""
-    resolved = [f for f in fates if not f["open"]]
-    success = sum(f["merged"] and not f["stopped"] and not f["removed"] for f in resolved)
+    pct, resolved = success_pct(fates)
     stoppers = [f for f in fates if f["stop_step"] >= 0]
     first = min(stoppers, key=lambda f: f["stop_step"]) if stoppers else None
-    return dict(success_pct=100.0 * success / len(resolved) if resolved else float("nan"), resolved=len(resolved),
+    return dict(success_pct=pct, resolved=resolved,
                 first_stop_s=first["stop_step"] * step_length if first else None,
                 first_stopper=("AV" if first["av"] else "HV") if first else None)
 
@@ -140,11 +144,9 @@ def markdown(result: dict) -> str:
 def study(checkpoint: str, seeds, duration: float, num_envs: int, fast_seed: int, overrides: tuple = ()) -> dict:
     """Both simulators' fates of one checkpoint: ``{"fast"|"sumo": {"groups": fate_summary, "runs": {run:
     run_summary}}}``."""
-    from zmerge_jax.config import Config, apply_overrides, from_dict, to_dict
-    from sumo_validate.evaluate import load_checkpoint_policy
+    from sumo_validate.evaluate import EvalSpec, resolve
 
-    trained, policy = load_checkpoint_policy(checkpoint)
-    cfg = from_dict(Config, apply_overrides(to_dict(trained), list(overrides)))
+    cfg, policy = resolve(EvalSpec(checkpoint=checkpoint, overrides=tuple(overrides)))
     dt, merge_start = cfg.sim.step_length, cfg.road.merge_start
     runs = dict(fast={f"road {e}": vehicle_fates(r, merge_start) for e, r in enumerate(
                     fast_records(cfg, policy, num_envs, int(round(duration / dt)), fast_seed))},

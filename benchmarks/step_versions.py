@@ -7,6 +7,11 @@ shared machine): for each checkout and slot count, one ``Simulator.step`` over `
 
 A smaller slot count steps the roads' first slots as a view (``batching.view_of``), as ``step_envs`` does
 for the emptier roads of a batch.
+
+``--rollout STEPS`` times instead what ``sim_throughput.py`` times: one chunk of STEPS steps of each checkout's
+``ChunkedRollout`` over ``--envs`` roads (its slot views, blocks and metrics as the checkout's default config sets
+them), per env-step. The single-step figures alone can mislead: a cost that only the views' smaller steps or the
+per-lane insertion pay shows here (BENCHMARKS.md, session 23).
 """
 from __future__ import annotations
 
@@ -42,6 +47,8 @@ def main(argv=None):
     parser.add_argument("--envs", type=int, default=256)
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--rollout", type=int, default=0, metavar="STEPS",
+                        help="time a ChunkedRollout chunk of this many steps instead of single steps per slot count")
     args = parser.parse_args(argv)
     keys = jax.random.split(jax.random.PRNGKey(3), args.envs)
     fns = {}
@@ -50,6 +57,12 @@ def main(argv=None):
         sim, params, chunked, view_of = load(root)
         warm = chunked(sim, params, args.envs, args.warmup)
         states = warm.run_chunk(warm.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))[0]
+        if args.rollout:
+            roll = chunked(sim, params, args.envs, args.rollout)
+            f = (lambda k, s, roll=roll: roll.run_chunk(s, jax.random.PRNGKey(2)))
+            jax.block_until_ready(f(keys, states))
+            fns[(root, "rollout")] = (f, states)
+            continue
         for n in args.slots:
             view = sim if n == sim.num_slots else view_of(sim, n)
             st = states if n == sim.num_slots else jax.tree_util.tree_map(
@@ -65,9 +78,11 @@ def main(argv=None):
             jax.block_until_ready(f(keys, st))
             best[k] = min(best[k], time.process_time() - t0)
             walls[k].append(time.perf_counter() - w0)
+    per = args.envs * max(args.rollout, 1)  # env-steps per call
     for (root, n), t in best.items():
-        print(f"{root}: {n:4d} slots {t / args.envs * 1e6:7.2f} us per env-step (CPU clock, best of {args.repeat}); "
-              f"wall clock median {statistics.median(walls[(root, n)]) / args.envs * 1e6:7.2f}")
+        what = f"rollout chunk of {args.rollout} steps" if n == "rollout" else f"{n:4d} slots"
+        print(f"{root}: {what} {t / per * 1e6:7.2f} us per env-step (CPU clock, best of {args.repeat}); "
+              f"wall clock median {statistics.median(walls[(root, n)]) / per * 1e6:7.2f}")
 
 
 if __name__ == "__main__":

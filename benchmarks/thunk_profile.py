@@ -2,9 +2,10 @@
 one jitted, vmapped stage timed by ``jax.profiler`` and charged to the line of the stage's top function that
 its root operation comes from (the compiled HLO's stack frames), with the function called on that line.
 
-    python benchmarks/thunk_profile.py [--stage step|lane_changes] [--envs 1024] [--calls 10] [--top 25]
+    python benchmarks/thunk_profile.py [--stage step|lane_changes] [--envs 1024] [--slots N] [--calls 10] [--top 25]
 
-On warmed-up default-demand roads (HV, PR 0). The thunk times are per call, summed over XLA's two worker
+On warmed-up default-demand roads (HV, PR 0); ``--slots N`` times the stage on a compacted view of the roads'
+first N slots (``batching.view_of``, as ``step_versions.py`` does; a batch steps its emptier roads so). The thunk times are per call, summed over XLA's two worker
 threads, so they add up to more than the wall time of a call; compare shares, and compare versions with
 ``step_versions.py`` (one process, interleaved). A fusion holds many operations: it is charged to its root
 (the value it computes), so a line's figure is what XLA computes for that value, inputs it fuses included.
@@ -30,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from sim_throughput import require_positive, warmed_roads  # noqa: E402
 
+from zmerge_jax.batching import view_of  # noqa: E402
 from zmerge_jax.dynamics import lane_change  # noqa: E402
 from zmerge_jax.types import VehicleControl  # noqa: E402
 
@@ -81,11 +83,18 @@ def main(argv=None):
     parser.add_argument("--stage", choices=sorted(TOP_FUNCTION), default="step")
     parser.add_argument("--envs", type=int, default=1024)
     parser.add_argument("--warmup", type=int, default=300, help="steps to fill the roads first")
+    parser.add_argument("--slots", type=int, default=0, help="time on a view of this many slots (0: all slots)")
     parser.add_argument("--calls", type=int, default=10, help="calls traced")
     parser.add_argument("--top", type=int, default=25, help="lines and thunks listed")
     args = parser.parse_args(argv)
     require_positive(parser, args, "envs", "warmup", "calls", "top")
     sim, params, states = warmed_roads(args.config, args.envs, args.warmup)
+    if args.slots:
+        if not 0 < args.slots <= sim.num_slots:
+            parser.error(f"--slots must be in 1..{sim.num_slots} (traffic.max_vehicles), got {args.slots}")
+        n, full = args.slots, sim.num_slots
+        sim = view_of(sim, n)
+        states = jax.tree_util.tree_map(lambda a: a[:, :n] if a.ndim == 2 and a.shape[1] == full else a, states)
     keys = jax.random.split(jax.random.PRNGKey(3), args.envs)
     control = VehicleControl.none(sim.num_slots)
     if args.stage == "step":
@@ -119,7 +128,7 @@ def main(argv=None):
         by_line[line] += us
         rows.append((us, name, " / ".join(f"{f[1]}:{f[2]}" for f in chain[-3:])))
     total = sum(thunks.values())
-    print(f"{args.stage}, {args.envs} envs: {wall:.0f} us per call ({wall / args.envs:.2f} us per env-step), "
+    print(f"{args.stage}, {args.envs} envs x {sim.num_slots} slots: {wall:.0f} us per call ({wall / args.envs:.2f} us per env-step), "
           f"thunks {total:.0f} us per call over {len(thunks)} thunks (both threads)")
     print(f"\nby line of {top_fn} (function called there):")
     for line, us in by_line.most_common(args.top):

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from tests.sumo_reference import insertion_speed as reference_insertion_speed
+from zmerge_jax.dynamics import idm
 from zmerge_jax.dynamics.insertion import insertion_speed
 
 # Inserted speeds observed in SUMO 1.28 (tools/sumo_probe/insertion_fit.txt): getLeader gap (bumper gap
@@ -27,6 +28,22 @@ def test_insertion_speed_matches_sumo_observations_and_the_reference(small):
                                      jnp.ones(grid_g.size, bool), jnp.float32(32.0)))
     expected = [reference_insertion_speed(g, v) for g, v in zip(grid_g.ravel(), grid_v.ravel())]
     np.testing.assert_allclose(got, expected, atol=2e-3)
+
+
+@pytest.mark.parametrize("delta", [4.0, 3.5])
+def test_insertion_speed_is_one_kernel_with_the_free_terms_values(small, delta):
+    """The 32 unrolled iterations compile without a conditional (``idm.free_term(in_chain=True)``: a ``cond`` per
+    free term split the chain into some 280 kernels per step, BENCHMARKS.md session 23), and that form gives
+    the ``cond`` form's values, at SUMO's delta 4 (two squarings) and at another (the float power)."""
+    _, params, _ = small
+    d = params.driver.replace(delta=jnp.float32(delta))
+    v = jnp.linspace(0.0, 35.0, 64, dtype=jnp.float32)
+    v0 = jnp.float32(32.0)
+    fused = jax.jit(lambda d, v: idm.free_term(d, v, v0, in_chain=True))(d, v)
+    np.testing.assert_array_equal(fused, jax.jit(lambda d, v: idm.free_term(d, v, v0))(d, v))
+    gaps = jnp.linspace(2.5, 150.0, 12, dtype=jnp.float32)
+    hlo = jax.jit(insertion_speed).lower(params.replace(driver=d), gaps, gaps / 5.0, jnp.ones(12, bool), v0).as_text()
+    assert "stablehlo.case" not in hlo and "stablehlo.if" not in hlo  # the lowered program holds no conditional
 
 
 def test_arrivals_are_poisson_and_wait_in_a_backlog(small, quiet_params):

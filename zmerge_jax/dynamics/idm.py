@@ -25,17 +25,23 @@ def secure_gap(p: DriverParams, v, v_leader):
     return jnp.maximum(0.0, v * p.tau + v * (v - v_leader) / (2.0 * jnp.sqrt(p.accel * p.decel)))
 
 
-def free_term(p: DriverParams, v, v0):
+def free_term(p: DriverParams, v, v0, in_chain: bool = False):
     """(v / v0)^delta: the free-road part of IDM, the same for every leader a vehicle looks at.
 
     At SUMO's default delta = 4 (a scalar, so one branch runs; batched parameters compute both and select) two
-    squarings replace the float power, which XLA's CPU backend computes as a log and an exp per element."""
+    squarings replace the float power, which XLA's CPU backend computes as a log and an exp per element.
+    ``in_chain`` (static): both forms computed and selected instead of a ``cond``, for a long elementwise chain
+    (``insertion.insertion_speed``'s 32 unrolled iterations on a few values per road): a ``cond`` is a kernel
+    boundary, and in that chain it split one fused kernel into some 280 small ones per step (BENCHMARKS.md,
+    session 23); the same values either way."""
     r = v / jnp.maximum(v0, NUMERICAL_EPS)
 
     def squared_twice(r):
         r2 = r * r
         return r2 * r2
 
+    if in_chain:
+        return jnp.where(p.delta == SQUARED_DELTA, squared_twice(r), r ** p.delta)
     return jax.lax.cond(p.delta == SQUARED_DELTA, squared_twice, lambda r: r ** p.delta, r)
 
 

@@ -47,13 +47,14 @@ def insertion_speed(params: SimParams, gap, v_tail, has_tail, v0):
     def body(_, carry):
         v, done = carry
         secure = room >= idm.secure_gap(d, v, v_tail)
-        v2 = idm.idm_speed(d, v, gap, v_tail, v0, d.min_gap, dt)
-        v3 = idm.idm_speed(d, v2, gap, v_tail, v0, d.min_gap, dt)
+        v2 = idm.idm_speed(d, v, gap, v_tail, v0, d.min_gap, dt, idm.free_term(d, v, v0, in_chain=True))
+        v3 = idm.idm_speed(d, v2, gap, v_tail, v0, d.min_gap, dt, idm.free_term(d, v2, v0, in_chain=True))
         settled = v2 - v3 < INSERTION_SETTLE_ACCEL * dt
         v_new = jnp.where(done | secure, v, v2)
         return v_new, done | secure | settled
 
-    # Unrolled: the iterations fuse into a few kernels instead of a loop of small ones (same arithmetic).
+    # Unrolled: the iterations fuse into a few kernels instead of a loop of small ones (same arithmetic); the free
+    # term ``in_chain``, as a cond would split them again.
     v, _ = jax.lax.fori_loop(0, INSERTION_ITERATIONS, body, (jnp.broadcast_to(v0, gap.shape), ~has_tail), unroll=True)
     return jnp.where(has_tail, v, v0)
 

@@ -16,14 +16,15 @@ SUMO_OBSERVED = [(54.47, 29.44, 32.00), (1.91, 30.93, 11.15), (13.50, 14.97, 15.
 
 def test_insertion_speed_matches_sumo_observations_and_the_reference(small):
     _, params, _ = small
+    speed = jax.jit(insertion_speed)  # op by op, the 32 unrolled iterations take 20 s to dispatch
     gaps = jnp.array([g + 2.5 for g, _, _ in SUMO_OBSERVED], jnp.float32)
     tails = jnp.array([v for _, v, _ in SUMO_OBSERVED], jnp.float32)
-    got = np.asarray(insertion_speed(params, gaps, tails, jnp.ones_like(gaps, bool), jnp.float32(32.0)))
+    got = np.asarray(speed(params, gaps, tails, jnp.ones_like(gaps, bool), jnp.float32(32.0)))
     # The observations are printed to 0.01 m and 0.01 m/s; one IDM step from 32 m/s amplifies that rounding.
     np.testing.assert_allclose(got, [v for _, _, v in SUMO_OBSERVED], atol=0.05)
     # A grid against the plain-Python reference.
     grid_g, grid_v = np.meshgrid(np.linspace(2.5, 150.0, 40), np.linspace(0.0, 32.0, 9))
-    got = np.asarray(insertion_speed(params, jnp.asarray(grid_g.ravel(), jnp.float32),
+    got = np.asarray(speed(params, jnp.asarray(grid_g.ravel(), jnp.float32),
                                      jnp.asarray(grid_v.ravel(), jnp.float32),
                                      jnp.ones(grid_g.size, bool), jnp.float32(32.0)))
     expected = [reference_insertion_speed(g, v) for g, v in zip(grid_g.ravel(), grid_v.ravel())]

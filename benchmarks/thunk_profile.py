@@ -5,9 +5,9 @@ its root operation comes from (the compiled HLO's stack frames), with the functi
     python benchmarks/thunk_profile.py [--stage step|lane_changes] [--envs 1024] [--slots N] [--calls 10] [--top 25]
 
 On warmed-up default-demand roads (HV, PR 0); ``--slots N`` times the stage on a compacted view of the roads'
-first N slots (``batching.view_of``, as ``step_versions.py`` does; a batch steps its emptier roads so). The thunk times are per call, summed over XLA's two worker
-threads, so they add up to more than the wall time of a call; compare shares, and compare versions with
-``step_versions.py`` (one process, interleaved). A fusion holds many operations: it is charged to its root
+first N slots (``batching.view_of``, as ``step_versions.py`` does; a batch steps its emptier roads so). The thunk
+times are per call, summed over XLA's two worker threads, so they add up to more than the wall time of a call;
+compare shares, and compare versions with ``step_versions.py`` (one process, interleaved). A fusion holds many operations: it is charged to its root
 (the value it computes), so a line's figure is what XLA computes for that value, inputs it fuses included.
 This is how the session-17 entry of BENCHMARKS.md found the argmax, the binary searches and the float power.
 """
@@ -128,8 +128,8 @@ def main(argv=None):
         by_line[line] += us
         rows.append((us, name, " / ".join(f"{f[1]}:{f[2]}" for f in chain[-3:])))
     total = sum(thunks.values())
-    print(f"{args.stage}, {args.envs} envs x {sim.num_slots} slots: {wall:.0f} us per call ({wall / args.envs:.2f} us per env-step), "
-          f"thunks {total:.0f} us per call over {len(thunks)} thunks (both threads)")
+    print(f"{args.stage}, {args.envs} envs x {sim.num_slots} slots: {wall:.0f} us per call "
+          f"({wall / args.envs:.2f} us per env-step), thunks {total:.0f} us per call over {len(thunks)} thunks (both threads)")
     print(f"\nby line of {top_fn} (function called there):")
     for line, us in by_line.most_common(args.top):
         print(f"  {us:8.1f} us {100 * us / total:5.1f} %  {line}")

@@ -24,9 +24,8 @@ def test_insertion_speed_matches_sumo_observations_and_the_reference(small):
     np.testing.assert_allclose(got, [v for _, _, v in SUMO_OBSERVED], atol=0.05)
     # A grid against the plain-Python reference.
     grid_g, grid_v = np.meshgrid(np.linspace(2.5, 150.0, 40), np.linspace(0.0, 32.0, 9))
-    got = np.asarray(speed(params, jnp.asarray(grid_g.ravel(), jnp.float32),
-                                     jnp.asarray(grid_v.ravel(), jnp.float32),
-                                     jnp.ones(grid_g.size, bool), jnp.float32(32.0)))
+    got = np.asarray(speed(params, jnp.asarray(grid_g.ravel(), jnp.float32), jnp.asarray(grid_v.ravel(), jnp.float32),
+                           jnp.ones(grid_g.size, bool), jnp.float32(32.0)))
     expected = [reference_insertion_speed(g, v) for g, v in zip(grid_g.ravel(), grid_v.ravel())]
     np.testing.assert_allclose(got, expected, atol=2e-3)
 

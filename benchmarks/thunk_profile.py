@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from sim_throughput import require_positive, warmed_roads  # noqa: E402
 
+from zmerge_jax import compaction  # noqa: E402
 from zmerge_jax.batching import view_of  # noqa: E402
 from zmerge_jax.dynamics import lane_change  # noqa: E402
 from zmerge_jax.types import VehicleControl  # noqa: E402
@@ -92,9 +93,8 @@ def main(argv=None):
     if args.slots:
         if not 0 < args.slots <= sim.num_slots:
             parser.error(f"--slots must be in 1..{sim.num_slots} (traffic.max_vehicles), got {args.slots}")
-        n, full = args.slots, sim.num_slots
-        sim = view_of(sim, n)
-        states = jax.tree_util.tree_map(lambda a: a[:, :n] if a.ndim == 2 and a.shape[1] == full else a, states)
+        sim = view_of(sim, args.slots)
+        states = jax.vmap(lambda s: compaction.state_view(s, args.slots))(states)
     keys = jax.random.split(jax.random.PRNGKey(3), args.envs)
     control = VehicleControl.none(sim.num_slots)
     if args.stage == "step":
